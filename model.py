@@ -1,0 +1,498 @@
+"""model.py: the LaRA-VLA network, small enough to train on two CPU cores.
+
+Paper: "Latent Reasoning VLA: Latent Thinking and Prediction for Vision-Language-Action Models" (LaRA-VLA),
+section "Model Architecture" and "Training Procedures". This one file holds, in reading order:
+
+  1. the token types and the LaRA attention mask (paper figure "Attention mechanism used in LaRA-VLA");
+  2. the vision encoder and its EMA target copy (eq. for theta_bar, `tau_v`);
+  3. the transformer ("VLM") with a KV cache and Coconut-style latent thinking
+     (each <|thinking|> input is the last hidden state of the position before it);
+  4. the losses L_cot, L_vis, L_act_dis (Stages I and II);
+  5. the DiT action expert and flow matching, L_act_con (Stage III);
+  6. generation in three modes: explicit CoT, latent thinking, no CoT;
+  7. checkpoints that load with torch.load(weights_only=True).
+
+The tokenizers (text and FAST) come first; data.py builds the batches this file consumes.
+`python model.py --bench` times training steps and inference on this machine.
+"""
+import argparse
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from _tok import SPECIALS, FastTokenizer, TextTokenizer  # noqa: F401  (re-exported)
+
+# ----------------------------------------------------------------------------------------------------------------
+# 1. Token types and the LaRA attention mask
+# ----------------------------------------------------------------------------------------------------------------
+PAD, IMG, STATE, TEXT, THINK, IMG_NEXT, ACT = range(7)
+BIDIRECTIONAL = (IMG, IMG_NEXT)  # blocks whose tokens see each other both ways
+
+
+def lara_attention_mask(types):
+    """(B, T) token types -> (B, 1, T, T) bool, True where query i may attend to key j.
+
+    Causal, padding masked, except that the current-image block and the IMG_NEXT block are bidirectional
+    within themselves (there is one of each per sequence, so "same type" means "same block"). Action tokens
+    are causal like text, so nothing before an action token sees it. Every position sees itself, so a pad
+    query never has an empty row (its output is ignored anyway).
+    """
+    T = types.shape[1]
+    idx = torch.arange(T, device=types.device)
+    causal = idx[:, None] >= idx[None, :]                                       # (T, T)
+    bidir = torch.zeros_like(types, dtype=torch.bool)
+    for t in BIDIRECTIONAL:
+        bidir |= types == t
+    same_block = (types[:, :, None] == types[:, None, :]) & bidir[:, :, None]   # (B, T, T)
+    allowed = (causal[None] | same_block) & (types != PAD)[:, None, :]
+    allowed |= torch.eye(T, dtype=torch.bool, device=types.device)[None]
+    return allowed[:, None]                                                     # (B, 1, T, T)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 2. Vision encoder and its EMA target
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class ModelConfig:
+    vocab_size: int = 512
+    d_model: int = 128
+    n_layer: int = 4
+    n_head: int = 4
+    n_vis: int = 16          # Nv visual tokens per image (a 4x4 grid)
+    n_img_next: int = 16     # IMG_NEXT tokens, the paper's 16 predicted visual latents
+    state_dim: int = 4
+    max_len: int = 320
+    tau_v: float = 0.99      # EMA decay of the target encoder (paper: tau_v)
+
+
+class VisionEncoder(nn.Module):
+    """uint8 image (B, H, W, 3) -> (B, Nv, d) visual tokens: a small conv net, pooled to a grid, then a projector."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d, self.grid = cfg.d_model, int(math.isqrt(cfg.n_vis))
+        assert self.grid ** 2 == cfg.n_vis, "n_vis must be a square number"
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, 32, 4, stride=2, padding=1), nn.GELU(),   # 64 -> 32
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),  # 32 -> 16
+            nn.Conv2d(64, d, 3, stride=2, padding=1), nn.GELU(),   # 16 -> 8
+        )
+        self.proj = nn.Linear(d, d)  # the "projector" into the transformer's width
+
+    def forward(self, image):
+        x = image.permute(0, 3, 1, 2).float() / 127.5 - 1.0        # (B, 3, H, W) in [-1, 1]
+        x = self.conv(x)                                           # (B, d, H/8, W/8)
+        x = F.adaptive_avg_pool2d(x, self.grid)                    # (B, d, g, g)
+        return self.proj(x.flatten(2).transpose(1, 2))             # (B, Nv, d)
+
+
+@torch.no_grad()
+def ema_update(target, online, tau):
+    """theta_bar <- tau * theta_bar + (1 - tau) * theta (paper, Stage I). tau = 1 leaves the target unchanged."""
+    for p_bar, p in zip(target.parameters(), online.parameters()):
+        p_bar.mul_(tau).add_(p.detach(), alpha=1.0 - tau)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 3. The transformer with a KV cache and latent thinking
+# ----------------------------------------------------------------------------------------------------------------
+class Block(nn.Module):
+    """Pre-norm transformer block; `kv` is this layer's cache (keys, values) of the earlier positions."""
+
+    def __init__(self, d, n_head):
+        super().__init__()
+        self.n_head = n_head
+        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv, self.out = nn.Linear(d, 3 * d), nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+
+    def forward(self, x, mask, kv=None):
+        B, T, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).split(d, dim=2)
+        q, k, v = (t.view(B, T, self.n_head, d // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
+        if kv is not None:
+            k, v = torch.cat([kv[0], k], 2), torch.cat([kv[1], v], 2)           # (B, nh, T_past + T, hs)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        x = x + self.out(y.transpose(1, 2).reshape(B, T, d))
+        x = x + self.mlp(self.ln2(x))
+        return x, (k, v)
+
+
+class LaRAVLA(nn.Module):
+    """The VLM: [IMG x Nv] [STATE] + the text part of a batch (see data.py), with the LaRA mask."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.vision = VisionEncoder(cfg)
+        self.vision_ema = VisionEncoder(cfg)            # target encoder for L_vis: EMA only, never gradients
+        self.vision_ema.load_state_dict(self.vision.state_dict())
+        self.vision_ema.requires_grad_(False)
+        self.state_proj = nn.Linear(cfg.state_dim, d)
+        self.tok_emb = nn.Embedding(cfg.vocab_size, d)
+        self.pos_emb = nn.Embedding(cfg.max_len, d)
+        self.blocks = nn.ModuleList([Block(d, cfg.n_head) for _ in range(cfg.n_layer)])
+        self.ln_f = nn.LayerNorm(d)
+        self.lm_head = nn.Linear(d, cfg.vocab_size, bias=False)
+        self.lm_head.weight = self.tok_emb.weight       # weight tying, as in GPT-2 / nanoGPT
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, std=0.02)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+
+    def update_ema(self, tau=None):
+        ema_update(self.vision_ema, self.vision, self.cfg.tau_v if tau is None else tau)
+
+    # -- building the input -------------------------------------------------------------------------------------
+    def prefix(self, image, state):
+        """The Nv image tokens and the state token: (B, Nv + 1, d) embeddings and their types."""
+        B = image.shape[0]
+        x = torch.cat([self.vision(image), self.state_proj(state)[:, None]], 1)
+        types = torch.full((B, self.cfg.n_vis + 1), IMG, dtype=torch.long, device=x.device)
+        types[:, -1] = STATE
+        return x, types
+
+    def positions(self, types):
+        """Position ids that skip padding, so a left-padded row still counts 0, 1, 2, ... over its real tokens."""
+        pos = (types != PAD).long().cumsum(1) - 1
+        if pos.max() >= self.cfg.max_len:
+            raise ValueError(f"sequence of {pos.max().item() + 1} tokens exceeds max_len={self.cfg.max_len}")
+        return pos.clamp(min=0)
+
+    def run(self, x, types_all, cache=None):
+        """One pass over the new inputs x (B, Tq, d) given all types so far (B, T_past + Tq).
+        Returns the final-norm hidden states (B, Tq, d) and the updated cache."""
+        Tq = x.shape[1]
+        mask = lara_attention_mask(types_all)[:, :, -Tq:]                   # (B, 1, Tq, T_past + Tq)
+        new_cache = []
+        for i, blk in enumerate(self.blocks):
+            x, kv = blk(x, mask, None if cache is None else cache[i])
+            new_cache.append(kv)
+        return self.ln_f(x), new_cache
+
+    def forward(self, batch, use_cache=True):
+        """Hidden states (B, Nv + 1 + L, d) and types (B, Nv + 1 + L) for a batch from data.collate.
+
+        Latent thinking (Coconut): the input at a <|thinking|> position p is the last hidden state at p - 1,
+        so k thinking tokens need k + 1 passes. With use_cache each pass runs only its new positions on the
+        KV cache of the earlier ones (gradients flow through the cache); without it every pass recomputes the
+        whole prefix, as Coconut's reference code does. Both give the same numbers.
+        """
+        pre_x, pre_types = self.prefix(batch["image"], batch["state"])
+        types = torch.cat([pre_types, batch["types"]], 1)                  # (B, T)
+        pos = self.positions(types)
+        x = torch.cat([pre_x, self.tok_emb(batch["tokens"])], 1) + self.pos_emb(pos)   # (B, T, d)
+        think = (types == THINK)
+        cols = think[0].nonzero().flatten().tolist()
+        if not torch.equal(think, think[:1].expand_as(think)):
+            raise ValueError("thinking tokens must sit in the same columns in every row (data.collate aligns them)")
+        if not cols:
+            return self.run(x, types)[0], types
+        bounds = [0] + cols + [x.shape[1]]
+        if use_cache:
+            outs, cache, prev = [], None, None
+            self.latents = []          # the fed-back hidden states, kept for tests and the latent analysis
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                seg = x[:, a:b]
+                if prev is not None:   # segment starts at a thinking position: feed back the previous hidden state
+                    self.latents.append(prev)
+                    seg = torch.cat([(prev + self.pos_emb(pos[:, a]))[:, None], seg[:, 1:]], 1)
+                h, cache = self.run(seg, types[:, :b], cache)
+                outs.append(h)
+                prev = h[:, -1]
+            return torch.cat(outs, 1), types
+        for c in cols:                 # recompute the prefix each time
+            h, _ = self.run(x[:, :c], types[:, :c])
+            x = torch.cat([x[:, :c], (h[:, -1] + self.pos_emb(pos[:, c]))[:, None], x[:, c + 1:]], 1)
+        return self.run(x, types)[0], types
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 4. Losses of Stages I and II
+# ----------------------------------------------------------------------------------------------------------------
+def next_token_loss(model, h_text, tokens, mask):
+    """Cross-entropy where mask is True: position p's token is predicted from the hidden state at p - 1."""
+    tgt_mask = mask[:, 1:]
+    if not tgt_mask.any():
+        return h_text.sum() * 0.0
+    logits = model.lm_head(h_text[:, :-1][tgt_mask])                 # (N, V)
+    return F.cross_entropy(logits, tokens[:, 1:][tgt_mask])
+
+
+def vlm_losses(model, batch, use_cache=True):
+    """L_cot, L_vis, L_act_dis for one batch (the stage scripts weight them)."""
+    h, types = model(batch, use_cache=use_cache)
+    n_pre = model.cfg.n_vis + 1
+    h_text = h[:, n_pre:]                                            # (B, L, d)
+    out = {
+        "L_cot": next_token_loss(model, h_text, batch["tokens"], batch["cot_mask"]),
+        "L_act_dis": next_token_loss(model, h_text, batch["tokens"], batch["act_mask"]),
+    }
+    is_next = types == IMG_NEXT
+    if is_next.any():
+        B = h.shape[0]
+        z_hat = h[is_next].view(B, model.cfg.n_img_next, -1)          # (B, 16, d) predicted visual latents
+        with torch.no_grad():
+            z = model.vision_ema(batch["image_next"])                  # (B, 16, d) EMA targets z_{t+1}
+        out["L_vis"] = F.l1_loss(z_hat, z)
+    else:
+        out["L_vis"] = h.sum() * 0.0
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 5. The DiT action expert and flow matching (Stage III)
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class DiTConfig:
+    d_cond: int = 128            # width of the VLM hidden states it reads
+    d_model: int = 128
+    n_layer: int = 4             # alternating cross- and self-attention (paper: 16 layers)
+    n_head: int = 4
+    action_dim: int = 4
+    horizon: int = 8
+    state_dim: int = 4
+    n_future: int = 4            # learned "future tokens" as in GR00T N1.5
+    flow_steps: int = 4          # Euler steps at inference, as the official code
+    tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
+
+
+def timestep_embedding(tau, dim):
+    """Sinusoidal embedding of the flow time tau in [0, 1]: (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
+    args = 1000.0 * tau[:, None] * freqs[None]
+    return torch.cat([args.sin(), args.cos()], 1)
+
+
+class DiTBlock(nn.Module):
+    """Adaptive-layer-norm block: attention (cross to the VLM states, or self) then MLP, gated by the timestep."""
+
+    def __init__(self, d, n_head, cross):
+        super().__init__()
+        self.cross = cross
+        self.ln1 = nn.LayerNorm(d, elementwise_affine=False)
+        self.ln2 = nn.LayerNorm(d, elementwise_affine=False)
+        self.attn = nn.MultiheadAttention(d, n_head, batch_first=True)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+        self.ada = nn.Linear(d, 6 * d)   # shift, scale, gate for the attention and the MLP
+        nn.init.zeros_(self.ada.weight)
+        nn.init.zeros_(self.ada.bias)
+
+    def forward(self, x, c, cond, cond_pad):
+        s1, g1, b1, s2, g2, b2 = self.ada(F.silu(c))[:, None].chunk(6, dim=2)  # each (B, 1, d)
+        h = self.ln1(x) * (1 + s1) + b1
+        if self.cross:   # padding of the VLM sequence is masked (the official code attends to it)
+            h = self.attn(h, cond, cond, key_padding_mask=cond_pad, need_weights=False)[0]
+        else:
+            h = self.attn(h, h, h, need_weights=False)[0]
+        x = x + (1 + g1) * h
+        return x + (1 + g2) * self.mlp(self.ln2(x) * (1 + s2) + b2)
+
+
+class ActionExpert(nn.Module):
+    """v_theta(a_tau, tau | h): inputs [state, future tokens, noised chunk] -> velocity of the chunk (B, H, D)."""
+
+    def __init__(self, cfg: DiTConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.state_in = nn.Linear(cfg.state_dim, d)
+        self.future = nn.Parameter(torch.randn(cfg.n_future, d) * 0.02)
+        self.action_in = nn.Linear(cfg.action_dim, d)
+        self.pos = nn.Parameter(torch.randn(1 + cfg.n_future + cfg.horizon, d) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.cond_proj = nn.Linear(cfg.d_cond, d)
+        self.blocks = nn.ModuleList([DiTBlock(d, cfg.n_head, cross=(i % 2 == 0)) for i in range(cfg.n_layer)])
+        self.ln_out = nn.LayerNorm(d, elementwise_affine=False)
+        self.out = nn.Linear(d, cfg.action_dim)
+
+    def forward(self, a_tau, tau, state, cond, cond_pad):
+        """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
+        B = a_tau.shape[0]
+        x = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1), self.action_in(a_tau)], 1)
+        x = x + self.pos                                                        # (B, 1 + nf + H, d)
+        c = self.time_mlp(timestep_embedding(tau, self.cfg.d_model))          # (B, d)
+        cond = self.cond_proj(cond)
+        for blk in self.blocks:
+            x = blk(x, c, cond, cond_pad)
+        return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
+
+
+def sample_tau(n, dist, device=None):
+    if dist == "uniform":
+        return torch.rand(n, device=device)
+    if dist == "beta":
+        return torch.distributions.Beta(1.5, 1.0).sample((n,)).to(device)
+    raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
+
+
+def flow_matching_loss(dit, actions, state, cond, cond_pad):
+    """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III)."""
+    eps = torch.randn_like(actions)
+    tau = sample_tau(actions.shape[0], dit.cfg.tau_dist, actions.device)
+    a_tau = (1 - tau[:, None, None]) * eps + tau[:, None, None] * actions
+    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad), actions - eps)
+
+
+def euler_sample(velocity, noise, steps):
+    """Integrate da/dtau = velocity(a, tau) from tau = 0 (noise) to tau = 1 (actions) in `steps` Euler steps."""
+    a, dt = noise, 1.0 / steps
+    for i in range(steps):
+        tau = torch.full((a.shape[0],), i * dt, device=a.device)
+        a = a + dt * velocity(a, tau)
+    return a
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 6. Generation: explicit CoT, latent thinking, no CoT (all with a KV cache)
+# ----------------------------------------------------------------------------------------------------------------
+class Generator:
+    """Incremental decoding for one policy query; holds the KV cache, the types so far and the last hidden state."""
+
+    def __init__(self, model, image, state):
+        self.model = model
+        x, self.types = model.prefix(image, state)
+        self.hidden = []                                     # every hidden state so far, for the DiT's condition
+        self._run(x, self.types)
+
+    def _run(self, x_emb, types_new, cache=True):
+        m = self.model
+        types_all = types_new if not self.hidden else torch.cat([self.types, types_new], 1)
+        pos = m.positions(types_all)[:, -x_emb.shape[1]:]
+        h, self.cache = m.run(x_emb + m.pos_emb(pos), types_all, None if not self.hidden else self.cache)
+        self.types = types_all
+        self.hidden.append(h)
+        return h
+
+    def feed(self, ids, type_id):
+        """Append token ids (B, n) of one type; returns their hidden states (B, n, d)."""
+        types = torch.full_like(ids, type_id)
+        return self._run(self.model.tok_emb(ids), types)
+
+    def think(self, n):
+        """n latent thinking steps: each input is the previous position's last hidden state."""
+        for _ in range(n):
+            last = self.hidden[-1][:, -1:]
+            self._run(last, torch.full(last.shape[:2], THINK, dtype=torch.long, device=last.device))
+
+    def logits(self):
+        return self.model.lm_head(self.hidden[-1][:, -1])   # (B, V)
+
+    def condition(self):
+        """All hidden states so far (B, T, d) and the padding mask (B, T) for the DiT."""
+        return torch.cat(self.hidden, 1), self.types == PAD
+
+
+def _ids(seq, like):
+    return torch.tensor([list(seq)], dtype=torch.long, device=like.device)
+
+
+@torch.no_grad()
+def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
+             max_cot=120, max_act=64, action_shape=(8, 4)):
+    """One policy query for a single observation (B = 1).
+
+    mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
+    mode "latent":   <|start_of_thinking|>, n_think latent passes, <|end_of_thinking|> (Stages II and III).
+    mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
+    With a `dit` the chunk comes from flow matching on all hidden states; otherwise from greedy FAST decoding.
+    Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text}.
+    """
+    g = Generator(model, image, state)
+    g.feed(_ids(prompt_ids, image), TEXT)
+    cot = []
+    if mode == "explicit":
+        for _ in range(max_cot):
+            nxt = int(g.logits().argmax())
+            if nxt == tok.img_next_id:
+                break
+            cot.append(nxt)
+            g.feed(_ids([nxt], image), TEXT)
+    elif mode == "latent":
+        g.feed(_ids([tok.start_think_id], image), TEXT)
+        g.think(n_think)
+        g.feed(_ids([tok.end_think_id], image), TEXT)
+    elif mode != "nocot":
+        raise ValueError(f"unknown mode {mode!r}: use 'explicit', 'latent' or 'nocot'")
+    if img_next and mode != "nocot":
+        g.feed(_ids([tok.img_next_id] * model.cfg.n_img_next, image), IMG_NEXT)
+    out = {"cot": tok.decode(cot), "fast": None, "actions": None}
+    if dit is not None:
+        cond, pad = g.condition()
+        noise = torch.randn(1, *action_shape, device=image.device)
+        out["actions"] = euler_sample(lambda a, t: dit(a, t, state, cond, pad), noise, dit.cfg.flow_steps)[0]
+        return out
+    g.feed(_ids(tok.encode(" Action:"), image), TEXT)
+    allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
+    allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0
+    allowed[tok.eos_id] = 0.0
+    fast = []
+    for _ in range(max_act):
+        nxt = int((g.logits()[0] + allowed).argmax())
+        if nxt == tok.eos_id:
+            break
+        fast.append(nxt - tok.action_offset)
+        g.feed(_ids([nxt], image), ACT)
+    out["fast"] = fast
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 7. Checkpoints: tensors and plain containers only, so torch.load(weights_only=True) can read them
+# ----------------------------------------------------------------------------------------------------------------
+STAGES = ("stage1", "stage2", "stage3")
+
+
+def save_checkpoint(path, stage, **parts):
+    """parts: model / dit state dicts, configs as dicts, tokenizer states, step, metrics (plain containers)."""
+    assert stage in STAGES, stage
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    torch.save({"stage": stage, "format": 1, **parts}, tmp)
+    os.replace(tmp, path)   # never leave a half-written checkpoint behind
+
+
+def load_checkpoint(path, expect_stage=None, hint=""):
+    """Load a checkpoint and refuse a missing, corrupt or wrong-stage file with a message that says what to do."""
+    hint = hint or (f"run python {dict(zip(STAGES, ('stage1_explicit.py', 'stage2_curriculum.py', 'stage3_flow.py')))[expect_stage]}"
+                    if expect_stage else "retrain the stage that wrote it")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint {path} not found: {hint} first")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle/zip errors differ by version; the message is what matters
+        raise ValueError(f"checkpoint {path} is corrupt or not a LaRA checkpoint ({type(e).__name__}): {hint}") from None
+    if not isinstance(ck, dict) or ck.get("stage") not in STAGES:
+        raise ValueError(f"checkpoint {path} is not a LaRA checkpoint: {hint}")
+    if expect_stage is not None and ck["stage"] != expect_stage:
+        raise ValueError(f"checkpoint {path} is from {ck['stage']}, expected {expect_stage}: {hint}")
+    return ck
+
+
+def build_model(ck_or_cfg):
+    """A LaRAVLA from a ModelConfig, or from a checkpoint dict (weights, EMA weights and config)."""
+    if isinstance(ck_or_cfg, ModelConfig):
+        return LaRAVLA(ck_or_cfg)
+    model = LaRAVLA(ModelConfig(**ck_or_cfg["model_config"]))
+    model.load_state_dict(ck_or_cfg["model"])
+    return model
+
+
+def count_params(module):
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def config_dict(cfg):
+    return asdict(cfg)

@@ -1,0 +1,186 @@
+"""The network of model.py as a specification: the LaRA mask, latent thinking, the EMA target, flow matching."""
+import torch
+import torch.nn.functional as F
+
+from model import (ACT, IMG, IMG_NEXT, PAD, STATE, TEXT, THINK, ActionExpert, DiTConfig, LaRAVLA, ModelConfig,
+                   euler_sample, flow_matching_loss, lara_attention_mask, vlm_losses)
+
+N_NEXT = 4
+
+
+def tiny_model(seed=0):
+    torch.manual_seed(seed)
+    return LaRAVLA(ModelConfig(vocab_size=40, d_model=32, n_layer=2, n_head=2, n_vis=4, n_img_next=N_NEXT,
+                               max_len=64)).eval()
+
+
+def synthetic_batch(B=2, n_think=3, seed=0):
+    """[BOS] t t t <sot> <think> x n <eot> t [IMG_NEXT x 4] t [ACT x 4] [EOS], right-padded by 2 in row 1."""
+    g = torch.Generator().manual_seed(seed)
+    types = ([TEXT] * 5 + [THINK] * n_think + [TEXT] * 2 + [IMG_NEXT] * N_NEXT + [TEXT] + [ACT] * 5)
+    L = len(types) + 2
+    tokens = torch.randint(7, 40, (B, L), generator=g)
+    ty = torch.tensor(types + [PAD, PAD]).repeat(B, 1)
+    ty[0, -2:] = ACT                    # row 0 has two more action tokens instead of padding
+    tokens[ty == PAD] = 0
+    tokens[ty == IMG_NEXT] = 3
+    return {
+        "tokens": tokens, "types": ty,
+        "cot_mask": ty == TEXT, "act_mask": ty == ACT,
+        "image": torch.randint(0, 256, (B, 16, 16, 3), generator=g).to(torch.uint8),
+        "image_next": torch.randint(0, 256, (B, 16, 16, 3), generator=g).to(torch.uint8),
+        "state": torch.rand(B, 4, generator=g),
+    }
+
+
+def test_lara_mask_exact_pattern():
+    types = torch.tensor([[IMG, IMG, STATE, TEXT, IMG_NEXT, IMG_NEXT, ACT, PAD]])
+    expected = torch.tensor([
+        # I  I  S  T  N  N  A  P     (key)
+        [1, 1, 0, 0, 0, 0, 0, 0],  # IMG sees the whole image block, nothing after it
+        [1, 1, 0, 0, 0, 0, 0, 0],
+        [1, 1, 1, 0, 0, 0, 0, 0],  # STATE: causal
+        [1, 1, 1, 1, 0, 0, 0, 0],  # TEXT: causal
+        [1, 1, 1, 1, 1, 1, 0, 0],  # IMG_NEXT: causal to the past, bidirectional in its block
+        [1, 1, 1, 1, 1, 1, 0, 0],
+        [1, 1, 1, 1, 1, 1, 1, 0],  # ACT: sees everything before it, never padding
+        [1, 1, 1, 1, 1, 1, 1, 1],  # a PAD query's output is ignored; as a key PAD is seen by nobody else
+    ], dtype=torch.bool)
+    assert torch.equal(lara_attention_mask(types)[0, 0], expected)
+
+
+def test_no_information_leaks_backwards_except_inside_bidirectional_blocks():
+    model, batch = tiny_model(), synthetic_batch(B=1, n_think=0)
+    with torch.no_grad():
+        h0, types = model(batch)
+    n_pre = model.cfg.n_vis + 1
+    L = batch["tokens"].shape[1]
+    for j in range(1, L):
+        b = {k: v.clone() for k, v in batch.items()}
+        b["tokens"][0, j] = (b["tokens"][0, j] + 1) % 40
+        with torch.no_grad():
+            h1, _ = model(b)
+        col = n_pre + j
+        changed = (h1[0] - h0[0]).abs().amax(-1) > 1e-6                 # (T,)
+        allowed = torch.zeros_like(changed)
+        allowed[col:] = True
+        if types[0, col] == IMG_NEXT:
+            allowed |= types[0] == IMG_NEXT                                # the block sees itself both ways
+        assert not (changed & ~allowed).any(), f"changing text position {j} leaked to earlier positions"
+        assert changed[col] or types[0, col] == PAD, "a token change must change its own output"
+
+
+def test_image_block_is_bidirectional_and_actions_are_invisible_to_earlier_tokens():
+    model, batch = tiny_model(), synthetic_batch(B=1, n_think=0)
+    with torch.no_grad():
+        h0, types = model(batch)
+        b = {k: v.clone() for k, v in batch.items()}
+        b["tokens"][b["types"] == ACT] = 7                                 # replace every action token
+        h1, _ = model(b)
+        img = {k: v.clone() for k, v in batch.items()}
+        img["image"][0, 12:, 12:] = 255 - img["image"][0, 12:, 12:]        # change the last image cell only
+        h2, _ = model(img)
+    first_act = int((types[0] == ACT).nonzero()[0])
+    assert torch.allclose(h0[0, :first_act], h1[0, :first_act], atol=1e-6)
+    assert not torch.allclose(h0[0, first_act:], h1[0, first_act:], atol=1e-4)
+    # the first image token sees the last image cell (bidirectional block)
+    assert (h2[0, 0] - h0[0, 0]).abs().max() > 1e-5
+
+
+def test_thinking_input_is_previous_last_hidden_state():
+    model, batch = tiny_model(), synthetic_batch(B=2, n_think=3)
+    inputs, outputs = [], []
+    h_in = model.blocks[0].register_forward_pre_hook(lambda m, args: inputs.append(args[0]))
+    h_out = model.ln_f.register_forward_hook(lambda m, args, out: outputs.append(out))
+    with torch.no_grad():
+        _, types = model(batch)
+    h_in.remove(), h_out.remove()
+    cols = (types[0] == THINK).nonzero().flatten().tolist()
+    assert len(inputs) == len(cols) + 1, "k thinking tokens take k + 1 passes"
+    pos = model.positions(types)
+    for j, c in enumerate(cols):
+        fed = inputs[j + 1][:, 0] - model.pos_emb(pos[:, c])               # input embedding at thinking col c
+        assert torch.allclose(fed, outputs[j][:, -1], atol=1e-6), f"thinking token {j} is not the previous hidden state"
+
+
+def test_cached_and_recomputed_latent_passes_agree():
+    model, batch = tiny_model(), synthetic_batch(B=2, n_think=3)
+    with torch.no_grad():
+        h_cache, _ = model(batch, use_cache=True)
+        h_full, _ = model(batch, use_cache=False)
+    assert torch.allclose(h_cache, h_full, atol=1e-5)
+
+
+def test_gradients_flow_through_every_latent_pass():
+    model, batch = tiny_model(), synthetic_batch(B=2, n_think=3)
+    model.train()
+    h, types = model(batch)
+    for z in model.latents:
+        z.retain_grad()
+    h[:, types[0] == ACT].pow(2).sum().backward()                      # a loss on the last pass only
+    assert len(model.latents) == 3
+    for i, z in enumerate(model.latents):
+        assert z.grad is not None and z.grad.abs().sum() > 0, f"no gradient through latent pass {i}"
+    assert all(p.grad is not None for p in model.blocks.parameters())
+
+
+def test_losses_are_finite_and_ema_target_gets_no_gradient():
+    model = tiny_model().train()
+    out = vlm_losses(model, synthetic_batch())
+    assert set(out) == {"L_cot", "L_vis", "L_act_dis"} and all(torch.isfinite(v) for v in out.values())
+    sum(out.values()).backward()
+    assert all(p.grad is None for p in model.vision_ema.parameters())
+    assert all(not p.requires_grad for p in model.vision_ema.parameters())
+    assert model.vision.conv[0].weight.grad is not None
+
+
+def test_ema_update_matches_formula_and_tau_one_is_identity():
+    model = tiny_model()
+    with torch.no_grad():
+        for p in model.vision.parameters():
+            p.add_(torch.randn_like(p))
+    before = [p.clone() for p in model.vision_ema.parameters()]
+    online = [p.clone() for p in model.vision.parameters()]
+    model.update_ema(tau=1.0)
+    assert all(torch.equal(a, b) for a, b in zip(before, model.vision_ema.parameters()))
+    model.update_ema(tau=0.9)
+    for b, o, p in zip(before, online, model.vision_ema.parameters()):
+        assert torch.allclose(p, 0.9 * b + 0.1 * o, atol=1e-7)
+
+
+def test_euler_sampler_with_exact_velocity_reaches_target():
+    target = torch.tensor([[[0.5, -0.25], [1.0, 0.0]]])                   # (1, H=2, D=2)
+    noise = torch.randn(1, 2, 2)
+    exact = lambda a, tau: (target - a) / (1 - tau[:, None, None])      # velocity of the linear path to `target`
+    for steps in (1, 4, 10):
+        assert torch.allclose(euler_sample(exact, noise, steps), target, atol=1e-5)
+
+
+def test_dit_learns_a_toy_conditional_distribution():
+    """Two conditions, each with its own action chunk: the DiT's loss falls and samples land near the right mode."""
+    torch.manual_seed(0)
+    cfg = DiTConfig(d_cond=8, d_model=32, n_layer=2, n_head=2, action_dim=2, horizon=4, state_dim=2, n_future=1)
+    dit = ActionExpert(cfg)
+    modes = torch.tensor([[0.8, -0.6], [-0.7, 0.5]])
+    opt = torch.optim.AdamW(dit.parameters(), lr=3e-3)
+
+    def batch(n):
+        c = torch.randint(0, 2, (n,))
+        cond = F.one_hot(c, 8).float()[:, None].repeat(1, 3, 1)              # (n, 3, 8)
+        pad = torch.zeros(n, 3, dtype=torch.bool)
+        pad[:, 2] = True
+        cond[:, 2] = 5.0                                                     # padding holds garbage: must be masked
+        return c, cond, pad, modes[c][:, None].repeat(1, 4, 1)
+    losses = []
+    for _ in range(300):
+        c, cond, pad, a = batch(64)
+        loss = flow_matching_loss(dit, a, torch.zeros(64, 2), cond, pad)
+        opt.zero_grad(), loss.backward(), opt.step()
+        losses.append(loss.item())
+    assert sum(losses[-30:]) / 30 < 0.5 * sum(losses[:30]) / 30
+    c, cond, pad, a = batch(200)
+    with torch.no_grad():
+        samples = euler_sample(lambda x, t: dit(x, t, torch.zeros(200, 2), cond, pad), torch.randn(200, 4, 2), 4)
+    err_right = (samples - a).norm(dim=-1).mean()
+    err_wrong = (samples - modes[1 - c][:, None]).norm(dim=-1).mean()
+    assert err_right < 0.3 and err_right < 0.25 * err_wrong
