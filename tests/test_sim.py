@@ -1,0 +1,316 @@
+"""The pick-place world as a specification: determinism, camera geometry, success semantics, spaces, the expert.
+
+    python -m pytest -q tests/test_sim.py
+"""
+import gymnasium
+import numpy as np
+import pytest
+
+import sim
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = sim.PickPlaceEnv(suite="single", split="all")
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def long_env():
+    env = sim.PickPlaceEnv(suite="long", split="all")
+    yield env
+    env.close()
+
+
+def run_expert(env, seed, until=None):
+    """Steps the expert; stops before executing the first action whose phase is `until`. Returns the infos."""
+    obs, info = env.reset(seed=seed)
+    expert, infos = sim.ScriptedExpert(env, seed=seed), [info]
+    for _ in range(env.max_steps):
+        action = expert.act(obs)
+        if expert.phase == until:
+            return infos, expert
+        obs, _, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        if terminated or truncated:
+            break
+    return infos, expert
+
+
+def isolate(env, name):
+    """Move every other object and container out of view and the hand to a back corner."""
+    for i, other in enumerate(n for n in env.task.bodies if n != name):
+        env.place(other, [2.0 + 0.3 * i, -2.0, sim.HALF])
+    env.data.qpos[:3] = sim.EE_HIGH
+    env.place(name, env.body_pos(name))
+
+
+def colour_mask(image, colour):
+    """Pixels whose colour points the same way in RGB as `colour`: shading scales it, the white lights keep its hue."""
+    rgb = image.astype(float) + 1e-6
+    ref = np.array(sim.RGB[colour])
+    cos = rgb @ ref / (np.linalg.norm(rgb, axis=-1) * np.linalg.norm(ref))
+    return (cos > 0.97) & (rgb.max(-1) > 30)
+
+
+def iou(a, b):
+    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = w * h
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+# ---------------------------------------------------------------- determinism and variety
+def test_same_seed_gives_identical_observations(env):
+    actions = np.random.default_rng(0).uniform(-1, 1, (15, 4))
+    runs = []
+    for _ in range(2):
+        obs, info = env.reset(seed=11)
+        frames = [(obs["image"].copy(), obs["state"].copy(), info["instruction"])]
+        for a in actions:
+            obs, *_ = env.step(a)
+            frames.append((obs["image"].copy(), obs["state"].copy(), None))
+        runs.append(frames)
+    for (im1, st1, ins1), (im2, st2, ins2) in zip(*runs):
+        assert np.array_equal(im1, im2) and np.array_equal(st1, st2) and ins1 == ins2
+
+
+def test_different_seeds_give_different_layouts_and_instructions(env):
+    layouts, instructions, images = set(), set(), []
+    for seed in range(8):
+        obs, info = env.reset(seed=seed)
+        layouts.add(tuple(np.round(np.concatenate(list(info["objects"].values())), 4)))
+        instructions.add(info["instruction"])
+        images.append(obs["image"])
+    assert len(layouts) == 8
+    assert len(instructions) >= 6
+    assert all(not np.array_equal(images[0], im) for im in images[1:])
+
+
+def test_instruction_names_the_targets_and_the_container(long_env):
+    for seed in range(5):
+        _, info = long_env.reset(seed=seed)
+        task = info["task"]
+        text = task.instruction
+        assert len(task.targets) == 2 and len(set(task.targets)) == 2
+        assert task.names[task.container] in text
+        positions = [text.index(task.names[t]) for t in task.targets]
+        assert positions == sorted(positions), "the targets are named in pick order"
+        assert 1 <= len([d for d in task.distractors if d.startswith("obj")]) <= 2
+        assert len([d for d in task.distractors if d.startswith("cont")]) == 1
+
+
+def test_objects_do_not_overlap(long_env):
+    for seed in range(10):
+        _, info = long_env.reset(seed=seed)
+        xy = {n: p[:2] for n, p in info["objects"].items()}
+        names = list(xy)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                min_gap = 0.15 if a.startswith("cont") and b.startswith("cont") else 0.06
+                assert np.linalg.norm(xy[a] - xy[b]) > min_gap, (seed, a, b)
+
+
+# ---------------------------------------------------------------- the camera
+def test_world_frame_matches_the_image(env):
+    env.reset(seed=0)
+    ee = env.ee_pos()
+    u0, v0 = env.project(ee)
+    u1, _ = env.project(ee + [0.05, 0, 0])
+    _, v1 = env.project(ee + [0, 0.05, 0])
+    _, v2 = env.project(ee + [0, 0, 0.05])
+    assert u1 > u0 + 3, "+x is image right"
+    assert v1 < v0 - 2 and v2 < v0 - 2, "+y (forward) and +z (up) are image up"
+
+
+def test_target_bbox_matches_its_colour_in_the_image(env):
+    ious = []
+    for seed in range(6):
+        _, info = env.reset(seed=seed)
+        target = info["task"].targets[0]
+        colour = info["task"].names[target].split()[0]
+        for xy in ([-0.15, -0.14], [0.15, 0.14], [0.0, 0.0]):
+            env.place(target, [*xy, sim.HALF], yaw=0.2)
+            isolate(env, target)
+            mask = colour_mask(env.render(), colour)
+            rows, cols = np.nonzero(mask)
+            assert cols.max() - cols.min() + 1 >= 4, "at least 4 px wide"
+            seen = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1]) / env.image_size
+            ious.append(iou(seen, env.bbox(target)))
+    assert min(ious) >= 0.6, ious
+
+
+def test_every_object_is_at_least_4px_wide(env, long_env):
+    for e in (env, long_env):
+        for seed in range(10):
+            _, info = e.reset(seed=seed)
+            for name in info["objects"]:
+                x1, y1, x2, y2 = e.bbox(name) * e.image_size
+                assert x2 - x1 >= 4 and y2 - y1 >= 4, (seed, name, x2 - x1, y2 - y1)
+
+
+# ---------------------------------------------------------------- success semantics
+def test_object_put_into_the_container_is_success(env):
+    _, info = env.reset(seed=3)
+    task = info["task"]
+    kind = task.kind(task.container)
+    env.place(task.targets[0], env.body_pos(task.container) + [0, 0, sim.BASE_TOP[kind] + sim.HALF + 0.002])
+    for _ in range(10):
+        _, reward, terminated, _, info = env.step([0, 0, 0, -1])
+        if terminated:
+            break
+    assert info["success"] and terminated and reward == 1.0
+
+
+def test_object_dropped_beside_the_container_is_not_success(env):
+    infos, expert = run_expert(env, seed=5, until="lower")     # carried over the container, still held
+    task = infos[-1]["task"]
+    c = env.body_pos(task.container)[:2]
+    others = [p[:2] for n, p in infos[-1]["objects"].items() if n not in (task.container, task.targets[0])]
+    spots = [c + 0.14 * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)]
+    spots = [p for p in spots if np.all(np.abs(p) < sim.EE_HIGH[:2] - 0.02)]
+    beside = max(spots, key=lambda p: min(np.linalg.norm(p - q) for q in others))   # a free spot on the table
+    for t in range(40):                 # carry it beside the container, lower, open, wait
+        ee = env.ee_pos()
+        goal = np.append(beside, 0.05 if t > 15 else 0.12)
+        gripper = 1 if t < 25 else -1
+        _, _, terminated, _, info = env.step(np.append(np.clip((goal - ee) / sim.MAX_DELTA, -1, 1), gripper))
+        assert not info["success"] and not terminated
+    target = env.body_pos(task.targets[0])
+    assert target[2] < sim.HALF + 0.01 and np.linalg.norm(target[:2] - c) > 0.1, "it lies on the table beside it"
+
+
+def test_closing_on_nothing_and_releasing_is_not_success(env):
+    _, info = env.reset(seed=2)
+    c = env.body_pos(info["task"].container)
+    start = env.body_pos(info["task"].targets[0])
+    script = [(np.append(c[:2], 0.1), -1, 25), (np.append(c[:2], 0.04), -1, 10), (None, 1, 6), (None, -1, 6),
+              (np.append(c[:2], 0.12), -1, 10)]
+    for goal, gripper, n in script:
+        for _ in range(n):
+            move = np.zeros(3) if goal is None else np.clip((goal - env.ee_pos()) / sim.MAX_DELTA, -1, 1)
+            _, _, terminated, _, info = env.step(np.append(move, gripper))
+            assert not info["success"] and not terminated
+        if gripper == 1:
+            assert env.gripper_opening() < 0.1, "closed on nothing, the fingers meet"
+    assert np.allclose(env.body_pos(info["task"].targets[0]), start, atol=1e-3)
+
+
+def test_object_held_low_inside_the_container_is_not_success(env):
+    infos, _ = run_expert(env, seed=1, until="open")     # lowered into the container, fingers still closed
+    target = infos[-1]["task"].targets[0]
+    for _ in range(8):                                  # press it onto the base and hold it there, still
+        _, _, terminated, _, info = env.step([0, 0, -0.3, 1])
+        assert not info["success"] and not terminated
+    assert env.in_container(target) and env.held(target)
+
+
+def test_object_stacked_on_another_is_not_success(long_env):
+    _, info = long_env.reset(seed=0)
+    task = info["task"]
+    base = long_env.body_pos(task.container)[2] + sim.BASE_TOP[task.kind(task.container)] + sim.HALF
+    bottom, top = task.targets
+    long_env.place(bottom, long_env.body_pos(task.container) + [0, 0, base + 0.002])
+    long_env.place(top, long_env.body_pos(task.container) + [0, 0, base + 2 * sim.HALF + 0.004])
+    for _ in range(15):
+        _, _, terminated, _, info = long_env.step([0, 0, 0, -1])
+        assert not info["success"] and not terminated
+    assert long_env.in_container(bottom) and not long_env.in_container(top), "the top one rests on the bottom one"
+    long_env.place(top, long_env.body_pos(task.container) + [0.1, 0.1, sim.HALF])     # only one in: still no
+    assert not long_env.step([0, 0, 0, -1])[4]["success"]
+
+
+def test_truncation_at_the_step_limit():
+    env = sim.PickPlaceEnv(max_steps=5)
+    env.reset(seed=0)
+    for t in range(5):
+        _, _, terminated, truncated, _ = env.step(np.zeros(4))
+        assert not terminated and truncated == (t == 4)
+    env.close()
+
+
+# ---------------------------------------------------------------- spaces and bad actions
+def test_observations_and_actions_stay_in_their_spaces(env):
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=4)
+    assert env.observation_space.contains(obs)
+    for _ in range(60):
+        action = rng.uniform(-3, 3, 4)      # out of range: clipped, not rejected
+        obs, *_ = env.step(action)
+        assert env.observation_space.contains(obs)
+        assert env.action_space.contains(np.clip(action, -1, 1).astype(np.float32))
+    assert obs["image"].dtype == np.uint8 and obs["image"].shape == (64, 64, 3)
+
+
+def test_actions_move_at_most_max_delta_per_step(env):
+    env.reset(seed=0)
+    for a in ([1, 0, 0, -1], [0, -1, 0, -1], [0, 0, 1, -1], [5, 0, 0, -1]):
+        for _ in range(3):
+            before = env.ee_pos()
+            env.step(a)
+            step = env.ee_pos() - before
+            assert np.abs(step).max() <= sim.MAX_DELTA * 1.15
+        assert np.abs(step).max() > sim.MAX_DELTA * 0.7, "a full action moves about MAX_DELTA"
+
+
+@pytest.mark.parametrize("action, message", [([np.nan, 0, 0, 0], "finite"), ([0, np.inf, 0, 0], "finite"),
+                                             ([0, 0, 0], "shape"), (np.zeros((2, 4)), "shape")])
+def test_bad_actions_raise_value_error(env, action, message):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+
+
+# ---------------------------------------------------------------- the scripted expert
+def test_expert_succeeds_on_most_episodes(env, long_env):
+    single = [run_expert(env, seed)[0][-1]["success"] for seed in range(100, 115)]
+    long = [run_expert(long_env, seed)[0][-1]["success"] for seed in range(100, 106)]
+    assert sum(single) >= 14 and sum(long) >= 5, (single, long)
+
+
+def test_expert_phases_follow_the_script(long_env):
+    obs, _ = long_env.reset(seed=3)
+    expert, seen = sim.ScriptedExpert(long_env, seed=3), []
+    for _ in range(long_env.max_steps):
+        obs, _, terminated, truncated, _ = long_env.step(expert.act(obs))
+        if not seen or seen[-1] != (expert.target_index, expert.phase):
+            seen.append((expert.target_index, expert.phase))
+        if terminated or truncated:
+            break
+    assert terminated
+    script = [(i, p) for i in (0, 1) for p in sim.ScriptedExpert.PHASES]
+    assert seen == script[:len(seen)] and len(seen) >= len(script) - 1, seen
+
+
+# ---------------------------------------------------------------- holdout split and registration
+def test_holdout_split_semantics():
+    combo = lambda task, name: (*task.names[name].split(), task.kind(task.container))
+    for suite in ("single", "long"):
+        rng = np.random.default_rng(0)
+        train = [sim.sample_task(rng, suite, sim.HOLDOUT, "train") for _ in range(200)]
+        held = [sim.sample_task(rng, suite, sim.HOLDOUT, "holdout") for _ in range(50)]
+        assert not any(combo(t, n) in sim.HOLDOUT for t in train for n in t.targets)
+        assert all(combo(t, t.targets[0]) in sim.HOLDOUT for t in held)
+        assert len({combo(t, t.targets[0]) for t in held}) == len(sim.HOLDOUT), "every held-out combination occurs"
+    env = sim.PickPlaceEnv(holdout=sim.HOLDOUT, split="holdout")
+    _, info = env.reset(seed=0)
+    assert combo(info["task"], info["task"].targets[0]) in sim.HOLDOUT
+    env.close()
+    with pytest.raises(ValueError, match="holdout"):
+        sim.PickPlaceEnv(holdout=[("purple", "cube", "bowl")])
+
+
+def test_tasks_are_pure_functions_of_the_seed():
+    a = sim.sample_task(np.random.default_rng(42), "long")
+    b = sim.sample_task(np.random.default_rng(42), "long")
+    assert a == b
+
+
+def test_registered_with_gymnasium():
+    for env_id, n_targets in (("LaRA/PickPlace-v0", 1), ("LaRA/PickPlaceLong-v0", 2)):
+        env = gymnasium.make(env_id)
+        obs, info = env.reset(seed=0)
+        assert env.observation_space.contains(obs) and len(info["task"].targets) == n_targets
+        obs, *_ = env.step(env.action_space.sample())
+        env.close()
