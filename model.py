@@ -18,15 +18,245 @@ The tokenizers (text and FAST) come first; data.py builds the batches this file 
 import argparse
 import math
 import os
+import re
 import time
-from dataclasses import asdict, dataclass
+import warnings
+from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from _tok import SPECIALS, FastTokenizer, TextTokenizer  # noqa: F401  (re-exported)
+# ----------------------------------------------------------------------------------------------------------------
+# Tokenizers: the text tokenizer of the synthetic instruction/CoT language, and FAST for action chunks
+# ----------------------------------------------------------------------------------------------------------------
+# Both save to plain Python containers (lists, dicts, str, int, float), so a checkpoint holding them loads with
+# torch.load(..., weights_only=True).
+
+SPECIALS = ["<pad>", "<bos>", "<eos>", "<img_next>", "<|start_of_thinking|>", "<|thinking|>", "<|end_of_thinking|>"]
+# Pre-tokenisation: words keep their leading space, digits are split one by one (so "0.5664" needs only the ten
+# digits and "."), other symbols stand alone, runs of whitespace are one piece. Concatenating the pieces gives back
+# the string exactly, which is what makes decode(encode(s)) == s.
+PRETOKEN = re.compile(r" ?[A-Za-z]+| ?\d| ?[^\sA-Za-z\d]|\s+")
+_SPECIAL_SPLIT = re.compile("(" + "|".join(re.escape(s) for s in SPECIALS) + ")")
+_CHARS = [chr(c) for c in range(32, 127)] + ["\t", "\n"]  # printable ASCII: the fallback for unseen words
+
+
+class TextTokenizer:
+    """Word-level tokenizer with a character fallback, plus `n_action` FAST action ids after the text vocabulary.
+
+    ids: [0, 7) specials (pad = 0), then printable ASCII characters, then the words seen by `fit`, then the action
+    tokens [action_offset, vocab_size). Special-token strings inside a text are encoded to their ids.
+    """
+
+    def __init__(self, words=(), n_action=0):
+        self.n_action = int(n_action)
+        (self.pad_id, self.bos_id, self.eos_id, self.img_next_id,
+         self.start_think_id, self.think_id, self.end_think_id) = range(len(SPECIALS))
+        self._set_words(words)
+
+    def _set_words(self, words):
+        base = SPECIALS + _CHARS
+        self.vocab = base + [w for w in words if w not in set(base)]
+        self.ids = {s: i for i, s in enumerate(self.vocab)}
+
+    def fit(self, texts, min_count=1):
+        """Add every multi-character piece seen at least `min_count` times (most frequent first)."""
+        counts = Counter()
+        for text in texts:
+            for piece in _SPECIAL_SPLIT.split(text):
+                if piece not in SPECIALS:
+                    counts.update(p for p in PRETOKEN.findall(piece) if len(p) > 1)
+        self._set_words(sorted((w for w, c in counts.items() if c >= min_count), key=lambda w: (-counts[w], w)))
+        return self
+
+    @property
+    def action_offset(self):
+        return len(self.vocab)
+
+    @property
+    def vocab_size(self):
+        return len(self.vocab) + self.n_action
+
+    def encode(self, text):
+        out = []
+        for piece in _SPECIAL_SPLIT.split(text):
+            if piece in SPECIALS:
+                out.append(self.ids[piece])
+                continue
+            for p in PRETOKEN.findall(piece):
+                i = self.ids.get(p)
+                if i is not None:
+                    out.append(i)
+                    continue
+                for ch in p:  # unseen word: spell it out
+                    if ch not in self.ids:
+                        warnings.warn(f"character {ch!r} is not printable ASCII; encoded as '?'")
+                    out.append(self.ids.get(ch, self.ids["?"]))
+        return out
+
+    def decode(self, ids):
+        """Every id to its string; action ids show as <act_i> (decode_actions gives their FAST ids)."""
+        off = self.action_offset
+        return "".join(self.vocab[i] if i < off else f"<act_{i - off}>" for i in map(int, ids))
+
+    def encode_actions(self, fast_ids):
+        return [self.action_offset + int(i) for i in fast_ids]
+
+    def decode_actions(self, ids):
+        # Ids outside the action range land outside FAST's range; FastTokenizer.decode drops them with a warning.
+        return [int(i) - self.action_offset for i in ids]
+
+    def state_dict(self):
+        return {"kind": "TextTokenizer", "vocab": list(self.vocab), "n_action": self.n_action}
+
+    @classmethod
+    def from_state(cls, d):
+        base = SPECIALS + _CHARS
+        if d.get("kind") != "TextTokenizer" or d["vocab"][:len(base)] != base:
+            raise ValueError("not a TextTokenizer state (or one from an incompatible version): retrain the model")
+        return cls(d["vocab"][len(base):], d["n_action"])
+
+
+def dct_matrix(H):
+    """Orthonormal DCT-II matrix C (H, H): coefficients = C @ x, and x = C.T @ coefficients."""
+    k, n = np.arange(H)[:, None], np.arange(H)[None, :]
+    C = np.sqrt(2.0 / H) * np.cos(np.pi * (2 * n + 1) * k / (2 * H))
+    C[0] /= np.sqrt(2.0)
+    return C
+
+
+def _merge_pair(x, pair, new, *extra):
+    """Replace every non-overlapping (left to right) occurrence of `pair` in the flat symbol array x by `new`.
+    Arrays in `extra` (same length as x) lose the same positions. Returns (x, *extra)."""
+    a, b = pair
+    idx = np.flatnonzero((x[:-1] == a) & (x[1:] == b))
+    if a == b and len(idx) > 1:  # in a run "a a a" only the 1st, 3rd, ... pair can merge
+        run_start = np.flatnonzero(np.r_[True, np.diff(idx) != 1])
+        pos_in_run = np.arange(len(idx)) - np.repeat(run_start, np.diff(np.r_[run_start, len(idx)]))
+        idx = idx[pos_in_run % 2 == 0]
+    x = x.copy()
+    x[idx] = new
+    return tuple(np.delete(y, idx + 1) for y in (x, *extra))
+
+
+class FastTokenizer:
+    """FAST (Pertsch et al. 2025): quantile normalisation, DCT along time, scale and round, BPE.
+
+    A normalised chunk (H, D) -> DCT-II per dimension -> round(scale * coefficients) -> flattened frequency-major
+    (every dimension's coefficient 0, then coefficient 1, ...) -> integers as base symbols -> BPE merges.
+    Smooth chunks have mostly zero high-frequency coefficients, which BPE packs into few tokens.
+    """
+
+    def __init__(self, scale=10.0, max_vocab=256):
+        self.scale, self.max_vocab = float(scale), int(max_vocab)
+        self.q01 = self.q99 = None  # (D,) 1st / 99th percentiles of the training actions
+        self.qmax = 0               # base symbols stand for the integers -qmax..qmax
+        self.merges = []            # [(left id, right id)], merge r creates id n_base + r
+
+    @property
+    def n_base(self):
+        return 2 * self.qmax + 1
+
+    @property
+    def vocab_size(self):
+        return self.n_base + len(self.merges)
+
+    # --- normalisation (statistics from the training set only): q01 -> -1, q99 -> +1, clipped ---
+    def _mid_half(self):
+        return (self.q99 + self.q01) / 2, np.maximum((self.q99 - self.q01) / 2, 1e-6)  # a constant dim maps to 0
+
+    def normalize(self, a):
+        mid, half = self._mid_half()
+        return np.clip((np.asarray(a, np.float64) - mid) / half, -1, 1).astype(np.float32)
+
+    def unnormalize(self, a):
+        mid, half = self._mid_half()
+        return (np.asarray(a, np.float64) * half + mid).astype(np.float32)
+
+    # --- the integer DCT sequence ---
+    def _symbols(self, chunks):
+        """(N, H, D) normalised -> (N, H*D) base symbol ids, frequency-major."""
+        coeff = np.einsum("kh,nhd->nkd", dct_matrix(chunks.shape[1]), chunks)  # (N, H freq, D)
+        q = np.clip(np.round(coeff * self.scale), -self.qmax, self.qmax).astype(np.int64)
+        return q.reshape(len(chunks), -1) + self.qmax
+
+    def fit(self, chunks):
+        """chunks: raw actions (N, H, D). Sets the quantiles, then learns BPE merges up to max_vocab ids."""
+        chunks = np.asarray(chunks, np.float64)
+        N, H, D = chunks.shape
+        flat = chunks.reshape(-1, D)
+        self.q01, self.q99 = np.percentile(flat, 1, axis=0), np.percentile(flat, 99, axis=0)
+        self.qmax = int(np.ceil(self.scale * np.sqrt(H)))  # |DCT coefficient| <= sqrt(H) for values in [-1, 1]
+        self.merges = []
+        seqs, counts = np.unique(self._symbols(self.normalize(chunks)), axis=0, return_counts=True)
+        # One flat array, sequences separated by -1; w = how often each unique sequence occurs.
+        x = np.c_[seqs, np.full(len(seqs), -1)].reshape(-1)
+        w = np.repeat(counts, H * D + 1).astype(np.float64)
+        while self.vocab_size < self.max_vocab:
+            left, right = x[:-1], x[1:]
+            ok = (left >= 0) & (right >= 0)
+            codes = left[ok] * self.max_vocab + right[ok]
+            tally = np.bincount(codes, weights=w[:-1][ok], minlength=1)
+            best = int(tally.argmax())
+            if tally[best] < 2:
+                break
+            pair = (best // self.max_vocab, best % self.max_vocab)
+            x, w = _merge_pair(x, pair, self.vocab_size, w)
+            self.merges.append(pair)
+        return self
+
+    def encode_batch(self, chunks):
+        """chunks: normalised (N, H, D) -> list of N token lists. Merges apply in the order they were learned,
+        which gives the same result as always merging the lowest-ranked pair first."""
+        chunks = np.asarray(chunks, np.float64)
+        x = np.c_[self._symbols(chunks), np.full(len(chunks), -1)].reshape(-1)
+        for r, pair in enumerate(self.merges):
+            x, = _merge_pair(x, pair, self.n_base + r)
+        ends = np.flatnonzero(x == -1)
+        return [s[:-1].tolist() for s in np.split(x, ends + 1)[:-1]]
+
+    def encode(self, chunk):
+        """chunk: normalised (H, D) -> token ids."""
+        return self.encode_batch(np.asarray(chunk)[None])[0]
+
+    def decode(self, ids, H, D):
+        """token ids -> normalised chunk (H, D). Never raises: unknown ids are dropped and a sequence of the wrong
+        length is truncated or zero-padded, each with a warning (a model's sampled tokens can be malformed)."""
+        expand = [[i] for i in range(self.n_base)]
+        for a, b in self.merges:
+            expand.append(expand[a] + expand[b])
+        syms, unknown = [], 0
+        for i in ids:
+            i = int(i)
+            if 0 <= i < len(expand):
+                syms.extend(expand[i])
+            else:
+                unknown += 1
+        if unknown:
+            warnings.warn(f"FAST decode: dropped {unknown} unknown token id(s)")
+        if len(syms) != H * D:
+            warnings.warn(f"FAST decode: {len(syms)} coefficients for a {H}x{D} chunk; truncated / zero-padded")
+            syms = (syms + [self.qmax] * (H * D))[:H * D]  # symbol qmax is the integer 0
+        coeff = (np.array(syms, np.float64) - self.qmax).reshape(H, D) / self.scale
+        return np.clip(dct_matrix(H).T @ coeff, -1, 1).astype(np.float32)
+
+    def state_dict(self):
+        return {"kind": "FastTokenizer", "scale": self.scale, "max_vocab": self.max_vocab, "qmax": self.qmax,
+                "q01": [float(v) for v in self.q01], "q99": [float(v) for v in self.q99],
+                "merges": [[int(a), int(b)] for a, b in self.merges]}
+
+    @classmethod
+    def from_state(cls, d):
+        if d.get("kind") != "FastTokenizer":
+            raise ValueError("not a FastTokenizer state: retrain the model")
+        tok = cls(d["scale"], d["max_vocab"])
+        tok.qmax, tok.merges = int(d["qmax"]), [tuple(m) for m in d["merges"]]
+        tok.q01, tok.q99 = np.array(d["q01"]), np.array(d["q99"])
+        return tok
+
 
 # ----------------------------------------------------------------------------------------------------------------
 # 1. Token types and the LaRA attention mask
@@ -155,13 +385,15 @@ class LaRAVLA(nn.Module):
         ema_update(self.vision_ema, self.vision, self.cfg.tau_v if tau is None else tau)
 
     # -- building the input -------------------------------------------------------------------------------------
+    def prefix_types(self, B, device):
+        types = torch.full((B, self.cfg.n_vis + 1), IMG, dtype=torch.long, device=device)
+        types[:, -1] = STATE
+        return types
+
     def prefix(self, image, state):
         """The Nv image tokens and the state token: (B, Nv + 1, d) embeddings and their types."""
-        B = image.shape[0]
         x = torch.cat([self.vision(image), self.state_proj(state)[:, None]], 1)
-        types = torch.full((B, self.cfg.n_vis + 1), IMG, dtype=torch.long, device=x.device)
-        types[:, -1] = STATE
-        return x, types
+        return x, self.prefix_types(image.shape[0], x.device)
 
     def positions(self, types):
         """Position ids that skip padding, so a left-padded row still counts 0, 1, 2, ... over its real tokens."""
@@ -359,33 +591,37 @@ def euler_sample(velocity, noise, steps):
 # 6. Generation: explicit CoT, latent thinking, no CoT (all with a KV cache)
 # ----------------------------------------------------------------------------------------------------------------
 class Generator:
-    """Incremental decoding for one policy query; holds the KV cache, the types so far and the last hidden state."""
+    """Incremental decoding of one policy query with a KV cache: each feed() is one pass over its new positions."""
 
-    def __init__(self, model, image, state):
-        self.model = model
-        x, self.types = model.prefix(image, state)
-        self.hidden = []                                     # every hidden state so far, for the DiT's condition
-        self._run(x, self.types)
+    def __init__(self, model, image, state, prompt_ids):
+        """The first pass: image tokens, state token and the prompt [BOS] instruction " @ " (and what follows it)."""
+        self.model, self.cache, self.hidden = model, None, []
+        x, pre_types = model.prefix(image, state)
+        self.types = pre_types[:, :0]
+        ids = torch.tensor([list(prompt_ids)], dtype=torch.long, device=image.device)
+        self._run(torch.cat([x, model.tok_emb(ids)], 1), torch.cat([pre_types, torch.full_like(ids, TEXT)], 1))
 
-    def _run(self, x_emb, types_new, cache=True):
+    def _run(self, x_emb, types_new):
         m = self.model
-        types_all = types_new if not self.hidden else torch.cat([self.types, types_new], 1)
+        types_all = torch.cat([self.types, types_new], 1)
         pos = m.positions(types_all)[:, -x_emb.shape[1]:]
-        h, self.cache = m.run(x_emb + m.pos_emb(pos), types_all, None if not self.hidden else self.cache)
+        h, self.cache = m.run(x_emb + m.pos_emb(pos), types_all, self.cache)
         self.types = types_all
         self.hidden.append(h)
-        return h
 
-    def feed(self, ids, type_id):
-        """Append token ids (B, n) of one type; returns their hidden states (B, n, d)."""
-        types = torch.full_like(ids, type_id)
-        return self._run(self.model.tok_emb(ids), types)
+    def feed(self, ids, types, latent_first=False):
+        """Append tokens (lists of ids and types). With latent_first the first one is a thinking position whose input
+        is the last hidden state so far (Coconut), so the last latent shares its pass with the tokens after it."""
+        dev = self.types.device
+        x = self.model.tok_emb(torch.tensor([ids], dtype=torch.long, device=dev))
+        if latent_first:
+            x = torch.cat([self.hidden[-1][:, -1:], x[:, 1:]], 1)
+        self._run(x, torch.tensor([types], dtype=torch.long, device=dev))
 
     def think(self, n):
-        """n latent thinking steps: each input is the previous position's last hidden state."""
+        """n latent thinking steps, one pass each: the input is the previous position's last hidden state."""
         for _ in range(n):
-            last = self.hidden[-1][:, -1:]
-            self._run(last, torch.full(last.shape[:2], THINK, dtype=torch.long, device=last.device))
+            self._run(self.hidden[-1][:, -1:], torch.full((1, 1), THINK, dtype=torch.long, device=self.types.device))
 
     def logits(self):
         return self.model.lm_head(self.hidden[-1][:, -1])   # (B, V)
@@ -395,11 +631,7 @@ class Generator:
         return torch.cat(self.hidden, 1), self.types == PAD
 
 
-def _ids(seq, like):
-    return torch.tensor([list(seq)], dtype=torch.long, device=like.device)
-
-
-@torch.no_grad()
+@torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
              max_cot=120, max_act=64, action_shape=(8, 4)):
     """One policy query for a single observation (B = 1).
@@ -410,31 +642,35 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     With a `dit` the chunk comes from flow matching on all hidden states; otherwise from greedy FAST decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text}.
     """
-    g = Generator(model, image, state)
-    g.feed(_ids(prompt_ids, image), TEXT)
+    if mode not in ("explicit", "latent", "nocot"):
+        raise ValueError(f"unknown mode {mode!r}: use 'explicit', 'latent' or 'nocot'")
+    nxt_ids = [tok.img_next_id] * model.cfg.n_img_next if img_next else []
+    nxt_types = [IMG_NEXT] * len(nxt_ids)
+    if dit is None:                     # FAST decoding: " Action:" comes next, in the same pass
+        act_text = tok.encode(" Action:")
+        nxt_ids, nxt_types = nxt_ids + act_text, nxt_types + [TEXT] * len(act_text)
     cot = []
-    if mode == "explicit":
-        for _ in range(max_cot):
+    if mode == "latent":
+        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id])
+        g.think(n_think - 1)
+        g.feed([tok.think_id, tok.end_think_id] + nxt_ids, [THINK, TEXT] + nxt_types, latent_first=True)
+    else:
+        g = Generator(model, image, state, prompt_ids)
+        stop = {tok.img_next_id} | ({nxt_ids[0]} if nxt_ids else set())
+        for _ in range(max_cot if mode == "explicit" else 0):
             nxt = int(g.logits().argmax())
-            if nxt == tok.img_next_id:
+            if nxt in stop:
                 break
             cot.append(nxt)
-            g.feed(_ids([nxt], image), TEXT)
-    elif mode == "latent":
-        g.feed(_ids([tok.start_think_id], image), TEXT)
-        g.think(n_think)
-        g.feed(_ids([tok.end_think_id], image), TEXT)
-    elif mode != "nocot":
-        raise ValueError(f"unknown mode {mode!r}: use 'explicit', 'latent' or 'nocot'")
-    if img_next and mode != "nocot":
-        g.feed(_ids([tok.img_next_id] * model.cfg.n_img_next, image), IMG_NEXT)
+            g.feed([nxt], [TEXT])
+        if nxt_ids:
+            g.feed(nxt_ids, nxt_types)
     out = {"cot": tok.decode(cot), "fast": None, "actions": None}
     if dit is not None:
         cond, pad = g.condition()
         noise = torch.randn(1, *action_shape, device=image.device)
         out["actions"] = euler_sample(lambda a, t: dit(a, t, state, cond, pad), noise, dit.cfg.flow_steps)[0]
         return out
-    g.feed(_ids(tok.encode(" Action:"), image), TEXT)
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0
     allowed[tok.eos_id] = 0.0
@@ -444,7 +680,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
         if nxt == tok.eos_id:
             break
         fast.append(nxt - tok.action_offset)
-        g.feed(_ids([nxt], image), ACT)
+        g.feed([nxt], [ACT])
     out["fast"] = fast
     return out
 
@@ -490,9 +726,81 @@ def build_model(ck_or_cfg):
     return model
 
 
+def load_tokenizers(ck):
+    """The text and FAST tokenizers saved in a checkpoint (FAST holds the action normalisation statistics)."""
+    return TextTokenizer.from_state(ck["tokenizers"]["text"]), FastTokenizer.from_state(ck["tokenizers"]["fast"])
+
+
 def count_params(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
-def config_dict(cfg):
-    return asdict(cfg)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Benchmark: python model.py --bench [--data data/single.npz]
+# ----------------------------------------------------------------------------------------------------------------
+def _median_ms(fn, n):
+    fn()                                                       # warm-up
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def bench(data_path, batch_size=32, n=10, threads=2):
+    """Forward+backward of a Stage I and a Stage II (k = 3) batch, and one action chunk in latent and explicit mode.
+    The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
+    and FAST decoding for its mean FAST length: the real token counts of a trained model."""
+    import data  # data.py imports this file for the tokenizers, so import it here
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    tok, fast = data.build_tokenizers(data_path)
+    model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size))
+    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model))
+    raw = data.load_dataset(data_path)
+    idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
+    res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
+    for name, mode in (("stage1", "stage1"), ("stage2_k3", ("stage2", 3))):
+        ds = data.SequenceDataset(raw, tok, fast, mode=mode)
+        batch = ds.batch(idx % len(ds))
+        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
+
+        def step():
+            model.zero_grad(set_to_none=True)
+            out = vlm_losses(model, batch)
+            (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
+        res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
+    res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
+    ds1 = data.SequenceDataset(raw, tok, fast, mode="stage1")
+    b = ds1.batch(np.arange(min(256, len(ds1))))
+    n_cot = int(b["cot_mask"].sum(1).float().mean()) - 1      # minus the end-of-CoT <img_next> target
+    n_act = int(b["act_mask"].sum(1).float().mean()) - 1      # minus EOS
+    res.update(mean_cot_tokens=n_cot, mean_fast_tokens=n_act)
+    model.eval()
+    prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
+    image, state = b["image"][:1], b["state"][:1]
+    modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
+             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
+    for name, kw in modes.items():
+        res[f"{name}_ms"] = _median_ms(lambda: generate(model, tok, image, state, prompt, **kw), 3 * n)
+    res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
+    return res
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description="time the model's training steps and inference on this machine")
+    p.add_argument("--bench", action="store_true", help="run the benchmark")
+    p.add_argument("--data", default="data/single.npz", help="dataset file from data.py (for real sequences)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    a = p.parse_args()
+    if not a.bench:
+        p.print_help()
+    else:
+        import platform
+        print(f"python model.py --bench --data {a.data} --threads {a.threads}  "
+              f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__})")
+        for k, v in bench(a.data, threads=a.threads).items():
+            print(f"  {k}: {v:.2f}" if isinstance(v, float) else f"  {k}: {v}")

@@ -184,3 +184,22 @@ def test_dit_learns_a_toy_conditional_distribution():
     err_right = (samples - a).norm(dim=-1).mean()
     err_wrong = (samples - modes[1 - c][:, None]).norm(dim=-1).mean()
     assert err_right < 0.3 and err_right < 0.25 * err_wrong
+
+
+def test_kv_cached_generation_matches_the_training_forward():
+    """Inference (one token or block per pass, KV cache, latents fed back) sees exactly what training computes."""
+    from model import Generator
+    model = tiny_model()
+    prompt, sot, think, eot, nxt = [1, 9, 10, 11], 4, 5, 6, 3
+    rest = [think, eot] + [nxt] * N_NEXT
+    types = [TEXT] * 5 + [THINK] * 3 + [TEXT] + [IMG_NEXT] * N_NEXT
+    batch = {"tokens": torch.tensor([prompt + [sot, think, think] + rest]), "types": torch.tensor([types]),
+             "image": torch.randint(0, 256, (1, 16, 16, 3), dtype=torch.uint8), "state": torch.rand(1, 4)}
+    with torch.no_grad():
+        h_train, _ = model(batch)
+        g = Generator(model, batch["image"], batch["state"], prompt + [sot])
+        g.think(2)
+        g.feed(rest, [THINK, TEXT] + [IMG_NEXT] * N_NEXT, latent_first=True)
+        h_gen, pad = g.condition()
+    assert h_gen.shape == h_train.shape and not pad.any()
+    assert torch.allclose(h_gen, h_train, atol=1e-5)

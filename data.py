@@ -1,0 +1,516 @@
+"""data.py: demonstrations with automatic CoT annotations, and the stage-specific sequences and batches.
+
+Paper: section "Data Collection" and appendix "Details of Data Pipeline". The pipeline is "anchor first, generate
+later", with the simulator's ground truth standing in for the paper's models:
+
+  * semantic anchor: the manipulated object(s) and the container, read from the Task (paper: Qwen3-VL on the first
+    frame and the instruction);
+  * temporal anchors: each trajectory is cut into atomic stages (reach, grasp, carry, release, retreat; one round
+    per target in `long`) at the changes of the gripper state, with keyframes at the boundaries;
+  * a subtask sentence per segment that names the object (paper: Qwen3-VL on the keyframes);
+  * the manipulated object's bbox in every frame from the camera projection (paper: GroundingDINO + SAM3);
+  * motion reasoning from the end-effector trajectory: the global direction to the segment's goal and the local
+    motion to the next step, as direction words, plus the gripper state.
+
+All of it is computed from the recorded trajectory (states, actions, object positions), never from the expert's
+internal phase, which is stored only so that the tests can check the segmentation against it.
+
+Directions (sim.py's frame, camera at -y looking toward +y): +y forward / -y backward (image up / down),
++x right / -x left (image right / left), +z upper / -z lower.
+
+The dataset file is one .npz of plain arrays (np.load(..., allow_pickle=False)): per step images (uint8 64x64),
+states [ee xyz, gripper opening], actions, the annotations (segment, gripper state, bbox, cot_subtask, cot_bbox,
+cot_reasoning) and the ground truth they came from (object and container positions, object bboxes, the expert's
+phase); per episode the seed, the instruction and the object names; episode_starts; format_version.
+
+Seeds: training episodes use seeds 0, 1, 2, ... (`--seed-start`; an episode the expert fails is skipped and the next
+seed is used); evaluation uses seeds from EVAL_SEED_START = 1_000_000 upward. collect() asserts that the ranges never
+meet. Training data leave out sim.HOLDOUT's combinations (split "train") so that eval.py can test generalisation.
+
+    python data.py --suite single --episodes 200 --out data/single.npz   # collect, annotate, write one .npz
+    python data.py --fast-report data/single.npz                         # FAST tokens per chunk vs H x D
+    python data.py --bench-batch data/single.npz                         # time to build a batch of 32
+"""
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+import sim
+from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer
+
+FORMAT_VERSION = 1
+EVAL_SEED_START = 1_000_000
+HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
+N_IMG_NEXT = 16            # <img_next> tokens per sequence (paper: 16)
+OPEN_LEVEL = 0.95          # gripper opening at which the gripper counts as open again
+GLOBAL_DEAD_ZONE = 0.01    # metres: closer than this to the segment's goal along an axis is "no motion"
+LOCAL_DEAD_ZONE = 0.25 * sim.MAX_DELTA   # metres per step: slower than this along an axis is "still"
+MINOR = 1 / 3              # an axis is named only if it is at least this fraction of the largest one
+# The state is normalised to [-1, 1] by the workspace limits (fixed numbers, so nothing to fit or to lose).
+STATE_STATS = {"low": [*map(float, sim.EE_LOW), 0.0], "high": [*map(float, sim.EE_HIGH), 1.0]}
+
+
+def regenerate_hint(path):
+    suite = "long" if "long" in os.path.basename(path) else "single"
+    return f"run python data.py --suite {suite} --episodes 200 --out {path} to regenerate it"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 1. Collection with the scripted expert
+# ----------------------------------------------------------------------------------------------------------------
+def record_episode(env, seed):
+    """One seeded expert episode, recorded per step (the observation before the action). None if it failed."""
+    obs, info = env.reset(seed=seed)
+    task, expert = info["task"], sim.ScriptedExpert(env, seed=seed)
+    rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
+                           "object_bboxes")}
+    for _ in range(env.max_steps):
+        a = expert.act(obs)
+        rec["images"].append(obs["image"])
+        rec["states"].append(obs["state"])           # [ee x, y, z, gripper opening]: the ee and the gripper
+        rec["actions"].append(a)
+        rec["phases"].append(expert.phase)           # for the tests only; the annotator never reads it
+        rec["expert_target"].append(expert.target_index)
+        rec["object_pos"].append([env.body_pos(n) for n in task.targets])
+        rec["container_pos"].append(env.body_pos(task.container))
+        rec["object_bboxes"].append([env.bbox(n) for n in task.targets])
+        obs, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+    if not info["success"]:
+        return None
+    ep = {k: np.asarray(v, np.float32 if k in ("object_pos", "container_pos", "object_bboxes") else None)
+          for k, v in rec.items()}
+    ep["task"], ep["seed"] = task, seed
+    return ep
+
+
+def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True):
+    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated."""
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+    episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
+    while len(episodes) < n_episodes:
+        assert seed < EVAL_SEED_START, f"training seed {seed} reached the evaluation seeds (>= {EVAL_SEED_START})"
+        ep = record_episode(env, seed)
+        if ep is not None:
+            ep.update(annotate_episode(ep))
+            episodes.append(ep)
+        seed += 1
+        done, now = len(episodes), time.time()
+        if verbose and (now - last_print > 2 or done == n_episodes):
+            left = (now - t0) / max(done, 1) * (n_episodes - done)
+            print(f"episode {done}/{n_episodes}: seed {seed - 1}, {seed - seed_start - done} failed, "
+                  f"{now - t0:.1f}s, {left:.0f}s left", flush=True)
+            last_print = now
+    env.close()
+    if verbose:
+        steps = sum(len(ep["actions"]) for ep in episodes)
+        agree = np.mean(np.concatenate([ep["segment"] == expert_segments(ep["phases"], ep["expert_target"],
+                                                                         len(ep["task"].targets)) for ep in episodes]))
+        print(f"collected {n_episodes} {suite} episodes ({steps} steps, seeds {seed_start}..{seed - 1}, "
+              f"{seed - seed_start - n_episodes} failed and skipped) in {time.time() - t0:.1f}s; "
+              f"segments agree with the expert's phases on {agree:.1%} of frames")
+    return episodes
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 2. The annotation pipeline (paper, appendix "Details of Data Pipeline")
+# ----------------------------------------------------------------------------------------------------------------
+def gripper_states(opening, close_cmd, ee):
+    """Per step "open" | "closing" | "closed" | "opening", from the gripper command, the measured opening and the hand.
+
+    A close command starts "closing"; it becomes "closed" once the opening has stopped falling (the fingers rest on
+    the object) and the hand moves on. An open command starts "opening"; it becomes "open" once the opening is back
+    above OPEN_LEVEL and the hand moves on. The hand holds still while the gripper acts (and squeezes), so "moves on"
+    marks the end of the grasp or release. Within one command the state changes once: noise cannot make it flicker.
+    """
+    T, out, done = len(opening), [], False
+    for t in range(T):
+        if t == 0 or close_cmd[t] != close_cmd[t - 1]:
+            done = not close_cmd[t] and opening[t] >= OPEN_LEVEL     # already open (as after reset)
+        nxt = min(t + 1, T - 1)
+        moving = np.abs(ee[nxt] - ee[t]).max() > LOCAL_DEAD_ZONE
+        settled = opening[nxt] >= opening[t] - 0.01 if close_cmd[t] else opening[t] >= OPEN_LEVEL
+        done = done or (settled and moving)
+        out.append(("closed" if done else "closing") if close_cmd[t] else ("open" if done else "opening"))
+    return out
+
+
+def segment(gripper, ee, object_pos):
+    """Temporal anchors: [(kind, start, end, target index)] with end exclusive; the boundaries are the keyframes.
+
+    Each run of one gripper state is a segment: closing = grasp, closed = carry, opening = release, and open = reach
+    when a grasp follows it (in `long` the stretch between two objects is the reach toward the next one) or retreat
+    after the last release. The target of a grasp is the target object nearest to the gripper when it starts.
+    """
+    runs, start = [], 0
+    for t in range(1, len(gripper) + 1):
+        if t == len(gripper) or gripper[t] != gripper[start]:
+            runs.append((gripper[start], start, t))
+            start = t
+    kind_of = {"closing": "grasp", "closed": "carry", "opening": "release"}
+    segs, target = [], 0
+    for i, (state, s, e) in enumerate(runs):
+        if state == "open":
+            nxt = next((r for r in runs[i:] if r[0] == "closing"), None)
+            if nxt is None:
+                segs.append(("retreat", s, e, target))
+                continue
+            target = int(np.argmin(np.linalg.norm(object_pos[nxt[1]] - ee[nxt[1]], axis=1)))
+            segs.append(("reach", s, e, target))
+        else:
+            if state == "closing":
+                target = int(np.argmin(np.linalg.norm(object_pos[s] - ee[s], axis=1)))
+            segs.append((kind_of[state], s, e, target))
+    return segs
+
+
+def direction_words(delta, dead_zone):
+    """(3,) xyz displacement -> "forward-left and lower", "right", "upper", ... or "still".
+
+    An axis is named when it moves more than dead_zone and at least MINOR of the largest axis."""
+    d = np.asarray(delta, float)
+    big = (np.abs(d) > dead_zone) & (np.abs(d) >= MINOR * np.abs(d).max())
+    horizontal = []
+    if big[1]:
+        horizontal.append("forward" if d[1] > 0 else "backward")
+    if big[0]:
+        horizontal.append("right" if d[0] > 0 else "left")
+    words = "-".join(horizontal)
+    if big[2]:
+        vertical = "upper" if d[2] > 0 else "lower"
+        words = f"{words} and {vertical}" if words else vertical
+    return words or "still"
+
+
+def reasoning_text(ee_now, ee_next, goal, gripper):
+    """Motion reasoning: global direction to the segment's goal, local motion to the next step, gripper state."""
+    g = direction_words(goal - ee_now, GLOBAL_DEAD_ZONE)
+    local = direction_words(ee_next - ee_now, LOCAL_DEAD_ZONE)
+    g = "stay still" if g == "still" else f"progress {g}"
+    local = "it is still" if local == "still" else f"it is moving {local}"
+    return f"globally the gripper should {g}, locally {local}; the gripper is {gripper}"
+
+
+def subtask_text(kind, obj, container):
+    """The subtask sentence of one segment, naming the object (and the container)."""
+    into = "onto" if container.endswith("plate") else "into"
+    return {"reach": f"reach toward the {obj}", "grasp": f"grasp the {obj}",
+            "carry": f"carry the {obj} toward the {container}", "release": f"release the {obj} {into} the {container}",
+            "retreat": f"retreat from the {container}"}[kind]
+
+
+def annotate(states, actions, object_pos, object_bboxes, obj_names, container_name):
+    """The CoT annotations of one trajectory: per step the segment, its target, the gripper state and the three
+    CoT parts "Subtask: ...", "BBox: [...]", "Reasoning: ..." (the format of DESIGN.md, "The sequence").
+
+    states (T, 4), actions (T, 4), object_pos (T, K, 3), object_bboxes (T, K, 4); obj_names: K target phrases."""
+    ee, T = states[:, :3].astype(np.float64), len(states)
+    gripper = gripper_states(states[:, 3], actions[:, 3] > 0, ee)
+    out = {k: [] for k in ("segment", "segment_target", "bbox", "cot_subtask", "cot_bbox", "cot_reasoning")}
+    for kind, s, e, k in segment(gripper, ee, object_pos):
+        goal = ee[min(e, T - 1)]                       # the ee position at the segment's end keyframe
+        sub = subtask_text(kind, obj_names[k], container_name)
+        for t in range(s, e):
+            box = np.round(object_bboxes[t, k], 4)
+            out["segment"].append(kind)
+            out["segment_target"].append(k)
+            out["bbox"].append(box)
+            out["cot_subtask"].append(f"Subtask: {sub}.")
+            out["cot_bbox"].append("BBox: [" + " ".join(f"{v:.4f}" for v in box) + "].")
+            out["cot_reasoning"].append(f"Reasoning: {reasoning_text(ee[t], ee[min(t + 1, T - 1)], goal, gripper[t])}.")
+    out = {k: np.asarray(v) for k, v in out.items()}
+    out["gripper"] = np.asarray(gripper)
+    return out
+
+
+# The expert's phases as segments, only to check the annotator against (in `long` the stretch between two objects,
+# the expert's retreat and the next reach, is one reach segment).
+PHASE_TO_SEGMENT = {"reach": "reach", "descend": "reach", "close": "grasp", "lift": "carry", "carry": "carry",
+                    "lower": "carry", "open": "release", "retreat": "retreat"}
+
+
+def expert_segments(phases, expert_target, n_targets):
+    return np.array([("reach" if p == "retreat" and k < n_targets - 1 else PHASE_TO_SEGMENT[p])
+                     for p, k in zip(phases, expert_target)])
+
+
+def annotate_episode(ep):
+    task = ep["task"]
+    return annotate(ep["states"], ep["actions"], ep["object_pos"], ep["object_bboxes"],
+                    [task.names[n] for n in task.targets], task.names[task.container])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 3. The dataset file: one .npz, plain arrays only (np.load(..., allow_pickle=False))
+# ----------------------------------------------------------------------------------------------------------------
+PER_STEP = ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos", "object_bboxes",
+            "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox", "cot_reasoning")
+PER_EPISODE = ("seeds", "instructions", "target_names", "container_names")
+
+
+def save_dataset(path, episodes, suite):
+    arrays = {k: np.concatenate([ep[k] for ep in episodes]) for k in PER_STEP}
+    arrays["episode_starts"] = np.cumsum([0] + [len(ep["actions"]) for ep in episodes])
+    arrays["seeds"] = np.array([ep["seed"] for ep in episodes])
+    arrays["instructions"] = np.array([ep["task"].instruction for ep in episodes])
+    arrays["target_names"] = np.array([[ep["task"].names[n] for n in ep["task"].targets] for ep in episodes])
+    arrays["container_names"] = np.array([ep["task"].names[ep["task"].container] for ep in episodes])
+    arrays["format_version"], arrays["suite"] = np.array(FORMAT_VERSION), np.array(suite)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)   # a crash while writing never leaves a half-written file under the real name
+
+
+def load_dataset(path):
+    """The arrays of a dataset file as a dict (plus "episode": the episode index of every step).
+    A missing, corrupt, truncated or wrong-version file raises with what to do."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"dataset {path} not found: {regenerate_hint(path)}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as e:  # zip, zlib, header and pickle errors all mean the same thing here
+        raise ValueError(f"dataset {path} is corrupt or truncated ({type(e).__name__}: {e}): "
+                         f"{regenerate_hint(path)}") from None
+    version = d["format_version"].item() if "format_version" in d and d["format_version"].size == 1 else None
+    if version != FORMAT_VERSION:
+        raise ValueError(f"dataset {path} has format version {version}, this data.py reads version {FORMAT_VERSION}: "
+                         f"{regenerate_hint(path)}")
+    missing = [k for k in PER_STEP + PER_EPISODE + ("episode_starts", "suite") if k not in d]
+    starts = d.get("episode_starts", np.zeros(1, int))
+    if missing or any(len(d[k]) != starts[-1] for k in PER_STEP if k in d) or \
+            any(len(d[k]) != len(starts) - 1 for k in PER_EPISODE if k in d):
+        raise ValueError(f"dataset {path} is inconsistent (missing {missing} or arrays of the wrong length): "
+                         f"{regenerate_hint(path)}")
+    d["episode"] = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    return d
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 4. Sequences and batches (DESIGN.md, "The sequence"; the batch keys are those model.py reads)
+# ----------------------------------------------------------------------------------------------------------------
+def normalize_state(state, stats=STATE_STATS):
+    """[ee xyz, opening] -> [-1, 1] by the workspace limits (float32, any leading shape)."""
+    lo, hi = np.asarray(stats["low"]), np.asarray(stats["high"])
+    return (2 * (np.asarray(state, np.float64) - lo) / (hi - lo) - 1).astype(np.float32)
+
+
+def action_chunks(actions, episode_starts, horizon=HORIZON):
+    """(T, 4) actions -> (T, H, 4) raw chunks a[t:t+H], padded past the episode's end by its final action with zero
+    motion (the gripper command held, the arm still)."""
+    out = np.empty((len(actions), horizon, actions.shape[1]), np.float32)
+    for s, e in zip(episode_starts[:-1], episode_starts[1:]):
+        last = actions[e - 1].copy()
+        last[:3] = 0.0
+        padded = np.concatenate([actions[s:e], np.repeat(last[None], horizon, 0)])
+        out[s:e] = np.lib.stride_tricks.sliding_window_view(padded, horizon, axis=0)[:e - s].transpose(0, 2, 1)
+    return out
+
+
+def prompt_text(instruction):
+    return instruction + " @ "
+
+
+def prompt_ids(tok, instruction):
+    """[BOS] instruction " @ ": the part before the CoT, the same in every stage."""
+    return [tok.bos_id] + tok.encode(prompt_text(instruction))
+
+
+ACTION_TEXT = " Action:"
+
+
+def part_texts(d):
+    """The three CoT parts of every step as they are tokenised: Subtask first (no leading space, it follows " @ "),
+    BBox and Reasoning with the space that separates them from what precedes them."""
+    return [d["cot_subtask"], np.char.add(" ", d["cot_bbox"]), np.char.add(" ", d["cot_reasoning"])]
+
+
+def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256):
+    """(TextTokenizer, FastTokenizer) fitted on a training dataset (a path or load_dataset's dict)."""
+    d = load_dataset(dataset) if isinstance(dataset, str) else dataset
+    assert d["seeds"].max() < EVAL_SEED_START, "tokenizers are fitted on training data only"
+    chunks = action_chunks(d["actions"], d["episode_starts"], horizon)
+    fast = FastTokenizer(scale=scale, max_vocab=max_vocab).fit(chunks)
+    texts = [prompt_text(s) for s in d["instructions"]] + [ACTION_TEXT]
+    texts += [s for part in part_texts(d) for s in np.unique(part)]
+    return TextTokenizer(n_action=fast.vocab_size).fit(texts), fast
+
+
+def _parse_mode(mode):
+    """-> (number of thinking latents or None for no thinking block, indices of the explicit CoT parts)."""
+    if mode == "stage1":
+        return None, (0, 1, 2)
+    if isinstance(mode, (tuple, list)) and len(mode) == 2 and mode[0] == "stage2" and mode[1] in (1, 2, 3):
+        return mode[1], tuple(range(mode[1], 3))
+    if mode == "stage3":
+        return 3, ()
+    if mode == "nocot":
+        return None, ()
+    raise ValueError(f"mode {mode!r}: use 'stage1', ('stage2', k) with k in 1..3, 'stage3' or 'nocot'")
+
+
+class SequenceDataset:
+    """(episode, step) samples as token sequences of one stage, pre-tokenised once.
+
+    mode "stage1":      [BOS] instr " @ " Subtask.. BBox.. Reasoning.. [IMG_NEXT x16] " Action:" FAST [EOS]
+    mode ("stage2", k): [BOS] instr " @ " <sot> <thinking> x k <eot> + the parts not yet latent + the rest
+    mode "stage3":      [BOS] instr " @ " <sot> <thinking> x 3 <eot> [IMG_NEXT x16]   (the DiT acts: no action tokens)
+    mode "nocot":       [BOS] instr " @ " " Action:" FAST [EOS]
+    img_next (default: True, False for "nocot") puts the 16 <img_next> tokens in (nocot + img_next = the "latent
+    visual only" ablation); actions (default: False for "stage3" only) puts " Action:" FAST [EOS] in.
+    future: the frame the img_next latents predict, "next" (t+1, as the paper) or "chunk_end" (t+H), clipped to the
+    episode's last frame. episodes: the episode indices to use (default all).
+    """
+
+    def __init__(self, d, tok, fast, mode="stage1", img_next=None, actions=None, future="next", horizon=HORIZON,
+                 episodes=None):
+        if future not in ("next", "chunk_end"):
+            raise ValueError(f"future {future!r}: use 'next' or 'chunk_end'")
+        self.n_think, self.explicit = _parse_mode(mode)
+        self.mode, self.tok, self.horizon = mode, tok, horizon
+        self.img_next = (mode != "nocot") if img_next is None else bool(img_next)
+        self.actions = (mode != "stage3") if actions is None else bool(actions)
+        self.state_stats = STATE_STATS
+        self.images = d["images"]
+        keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
+        self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
+        self.episode = d["episode"]
+        ends = d["episode_starts"][1:][d["episode"]] - 1                   # last step of each step's episode
+        ahead = 1 if future == "next" else horizon
+        self.future = np.minimum(np.arange(len(self.episode)) + ahead, ends)
+        self.states = normalize_state(d["states"])
+        self.chunks = fast.normalize(action_chunks(d["actions"], d["episode_starts"], horizon))   # (T, H, 4)
+        self.prefix = [prompt_ids(tok, s) for s in d["instructions"]]
+        cache = {}   # many steps share a sentence: encode each distinct one once
+        for part in part_texts(d):
+            for s in np.unique(part):
+                cache[s] = tok.encode(str(s))
+        self.parts = [[cache[s] for s in part] for part in part_texts(d)]
+        self.action_text = tok.encode(ACTION_TEXT)
+        self.fast_ids = [tok.encode_actions(f) for f in fast.encode_batch(self.chunks)] if self.actions else None
+
+    def __len__(self):
+        return len(self.index)
+
+    def __getitem__(self, i):
+        """One sample: the prompt ids, and the rest of the sequence with its types, masks and roles."""
+        t, tok = int(self.index[i]), self.tok
+        ids, types, cot, act, role = [], [], [], [], []
+
+        def add(new, typ, is_cot=False, is_act=False, r=0):
+            ids.extend(new)
+            types.extend([typ] * len(new))
+            cot.extend([is_cot] * len(new))
+            act.extend([is_act] * len(new))
+            role.extend(r if isinstance(r, list) else [r] * len(new))
+
+        if self.n_think is not None:
+            add([tok.start_think_id], TEXT)
+            add([tok.think_id] * self.n_think, THINK, r=list(range(1, self.n_think + 1)))  # latent j replaces part j
+            add([tok.end_think_id], TEXT)
+        for j in self.explicit:
+            add(self.parts[j][t], TEXT, is_cot=True, r=j + 1)
+        end_of_cot = len(ids)        # the first token after the explicit text is the end-of-CoT target
+        if self.img_next:
+            add([tok.img_next_id] * N_IMG_NEXT, IMG_NEXT)
+        if self.actions:
+            add(self.action_text, TEXT)
+            add(self.fast_ids[t] + [tok.eos_id], ACT, is_act=True)
+        if self.explicit and end_of_cot < len(ids):
+            cot[end_of_cot] = True
+        return {"prefix": self.prefix[self.episode[t]], "tokens": ids, "types": types, "cot_mask": cot,
+                "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
+                "state": self.states[t], "actions": self.chunks[t]}
+
+    def batch(self, idx):
+        return collate([self[int(i)] for i in idx], self.tok.pad_id)
+
+
+def collate(samples, pad_id=0):
+    """Samples -> the batch dict of model.py. The prompt is LEFT-padded, so the first token after " @ " (and with it
+    every thinking token) sits in the same column of every row; the rest is RIGHT-padded."""
+    B = len(samples)
+    P = max(len(s["prefix"]) for s in samples)
+    L = P + max(len(s["tokens"]) for s in samples)
+    tokens = np.full((B, L), pad_id, np.int64)
+    types = np.full((B, L), PAD, np.int64)
+    cot, act, role = np.zeros((B, L), bool), np.zeros((B, L), bool), np.zeros((B, L), np.int64)
+    for b, s in enumerate(samples):
+        p, n = len(s["prefix"]), len(s["tokens"])
+        tokens[b, P - p:P], types[b, P - p:P] = s["prefix"], TEXT
+        tokens[b, P:P + n], types[b, P:P + n] = s["tokens"], s["types"]
+        cot[b, P:P + n], act[b, P:P + n], role[b, P:P + n] = s["cot_mask"], s["act_mask"], s["role"]
+    stack = lambda k: torch.from_numpy(np.stack([s[k] for s in samples]))
+    return {"tokens": torch.from_numpy(tokens), "types": torch.from_numpy(types), "cot_mask": torch.from_numpy(cot),
+            "act_mask": torch.from_numpy(act), "role": torch.from_numpy(role), "image": stack("image"),
+            "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions")}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# 5. Reports and the command line
+# ----------------------------------------------------------------------------------------------------------------
+def fast_report(path, horizon=HORIZON):
+    """FAST tokens per chunk against H x D, fitted on 90% of the episodes and measured on the other 10%."""
+    d = load_dataset(path)
+    E = len(d["seeds"])
+    train = d["episode"] < max(1, int(0.9 * E))
+    chunks = action_chunks(d["actions"], d["episode_starts"], horizon)
+    for max_vocab in (128, 256, 512):
+        fast = FastTokenizer(max_vocab=max_vocab).fit(chunks[train])
+        held = fast.normalize(chunks[~train] if (~train).any() else chunks)
+        ids = fast.encode_batch(held)
+        n = np.array([len(i) for i in ids])
+        err = np.stack([fast.decode(i, horizon, 4) for i in ids]) - held
+        print(f"FAST vocab {fast.vocab_size} ({fast.n_base} base + {len(fast.merges)} merges): {n.mean():.1f} tokens "
+              f"per chunk (median {np.median(n):.0f}, max {n.max()}) vs H x D = {horizon} x 4 = {horizon * 4}; "
+              f"held-out round trip: RMS err {np.sqrt((err ** 2).mean()):.4f}, max {np.abs(err).max():.4f}, "
+              f"{(np.abs(err) > 1 / fast.scale).mean():.3%} of values beyond 1/scale = {1 / fast.scale:.2f} "
+              f"({len(held)} chunks)")
+
+
+def bench_batch(path, batch_size=32, n=200):
+    d = load_dataset(path)
+    tok, fast = build_tokenizers(d)
+    rng = np.random.default_rng(0)
+    for mode in ("stage1", ("stage2", 2), "stage3"):
+        t0 = time.perf_counter()
+        ds = SequenceDataset(d, tok, fast, mode=mode)
+        t_init = time.perf_counter() - t0
+        ds.batch(rng.integers(0, len(ds), batch_size))
+        t0 = time.perf_counter()
+        for _ in range(n):
+            b = ds.batch(rng.integers(0, len(ds), batch_size))
+        ms = 1000 * (time.perf_counter() - t0) / n
+        print(f"{mode}: batch of {batch_size} in {ms:.2f} ms (length {b['tokens'].shape[1]}); "
+              f"pre-tokenising {len(ds)} samples took {t_init:.1f}s")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", default="single", choices=["single", "long"], help="task suite to collect")
+    p.add_argument("--episodes", type=int, default=200, help="successful episodes to keep")
+    p.add_argument("--out", default=None, help="dataset file to write (default data/<suite>.npz)")
+    p.add_argument("--seed-start", type=int, default=0, help="first training seed (must stay below EVAL_SEED_START)")
+    p.add_argument("--split", default="train", choices=["train", "all"],
+                   help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
+    p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")
+    p.add_argument("--bench-batch", metavar="NPZ", help="time building batches of 32 from a dataset file, then exit")
+    args = p.parse_args()
+    if args.fast_report:
+        return fast_report(args.fast_report)
+    if args.bench_batch:
+        return bench_batch(args.bench_batch)
+    out = args.out or f"data/{args.suite}.npz"
+    t0 = time.time()
+    episodes = collect(args.suite, args.episodes, args.seed_start, args.split)
+    save_dataset(out, episodes, args.suite)
+    print(f"wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB); total time {time.time() - t0:.1f}s")
+
+
+if __name__ == "__main__":
+    main()

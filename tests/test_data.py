@@ -1,0 +1,344 @@
+"""data.py as a specification: collection, the automatic CoT annotations, the dataset file, stage sequences, batches."""
+import re
+import time
+
+import numpy as np
+import pytest
+
+import data
+import sim
+from model import ACT, IMG_NEXT, PAD, TEXT, THINK
+
+@pytest.fixture(scope="module")
+def files(sim_dataset, tmp_path_factory):
+    """The session's 8 `single` episodes (conftest.py) and 3 `long` ones collected here."""
+    long_path = str(tmp_path_factory.mktemp("data") / "long.npz")
+    data.save_dataset(long_path, data.collect("long", 3, verbose=False), "long")
+    return {"single": sim_dataset, "long": long_path}
+
+
+@pytest.fixture(scope="module")
+def single(files):
+    return data.load_dataset(files["single"])
+
+
+@pytest.fixture(scope="module")
+def long(files):
+    return data.load_dataset(files["long"])
+
+
+@pytest.fixture(scope="module")
+def toks(single):
+    return data.build_tokenizers(single)
+
+
+def episodes(d):
+    for e, (s, t) in enumerate(zip(d["episode_starts"][:-1], d["episode_starts"][1:])):
+        yield e, slice(s, t)
+
+
+# ---- collection --------------------------------------------------------------------------------------------------
+def test_only_successful_episodes_are_kept():
+    env = sim.PickPlaceEnv("single", max_steps=5)
+    assert data.record_episode(env, 0) is None          # the expert cannot finish in 5 steps
+
+
+def test_training_seeds_never_reach_evaluation_seeds(single):
+    assert single["seeds"].max() < data.EVAL_SEED_START
+    assert list(single["seeds"]) == sorted(set(single["seeds"]))
+    with pytest.raises(AssertionError, match="evaluation seeds"):
+        data.collect("single", 1, seed_start=data.EVAL_SEED_START, verbose=False)
+    bad = dict(single, seeds=single["seeds"] + data.EVAL_SEED_START)
+    with pytest.raises(AssertionError, match="training data only"):
+        data.build_tokenizers(bad)
+
+
+def test_recorded_arrays_have_the_documented_shapes(single):
+    T = single["episode_starts"][-1]
+    assert single["images"].shape == (T, 64, 64, 3) and single["images"].dtype == np.uint8
+    assert single["states"].shape == single["actions"].shape == (T, 4)
+    assert single["object_pos"].shape == (T, 1, 3) and single["object_bboxes"].shape == (T, 1, 4)
+    assert single["instructions"].dtype.kind == "U" and single["cot_reasoning"].dtype.kind == "U"
+
+
+# ---- temporal anchors --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("suite", ["single", "long"])
+def test_segments_agree_with_the_expert_phases_on_95_percent_of_frames(suite, single, long):
+    d = {"single": single, "long": long}[suite]
+    expert = data.expert_segments(d["phases"], d["expert_target"], d["target_names"].shape[1])
+    agree = np.mean(d["segment"] == expert)
+    assert agree >= 0.95, f"{suite}: segments agree with the expert on {agree:.1%} of frames"
+
+
+@pytest.mark.parametrize("suite", ["single", "long"])
+def test_every_segment_boundary_is_a_gripper_state_change(suite, single, long):
+    d = {"single": single, "long": long}[suite]
+    for _, sl in episodes(d):
+        seg, grip = d["segment"][sl], d["gripper"][sl]
+        close, opening = d["actions"][sl, 3] > 0, d["states"][sl, 3]
+        bounds = [t for t in range(1, len(seg)) if seg[t] != seg[t - 1]]
+        assert all(grip[t] != grip[t - 1] for t in bounds)
+        assert bounds == [t for t in range(1, len(grip)) if grip[t] != grip[t - 1]]
+        for t in bounds:
+            if seg[t] in ("grasp", "release"):       # these start exactly where the gripper command switches
+                assert close[t] != close[t - 1] and close[t] == (seg[t] == "grasp")
+            elif seg[t] == "carry":                  # after the fingers have stopped closing on the object
+                assert close[t] and close[t - 1] and opening[t] >= opening[t - 1] - 0.01
+            else:                                    # reach / retreat: after the gripper is open again
+                assert not close[t] and opening[t] >= data.OPEN_LEVEL
+        switches = [t for t in range(1, len(close)) if close[t] != close[t - 1]]
+        assert set(switches) <= set(bounds)
+
+
+def test_segments_come_in_order_one_round_per_target(single, long):
+    one = ["reach", "grasp", "carry", "release"]
+    for d, K in ((single, 1), (long, 2)):
+        for _, sl in episodes(d):
+            seg, tgt = d["segment"][sl], d["segment_target"][sl]
+            runs = [(s, k) for i, (s, k) in enumerate(zip(seg, tgt)) if i == 0 or s != seg[i - 1]]
+            rounds = [(s, k) for k in range(K) for s in one]
+            assert runs in (rounds, rounds + [("retreat", K - 1)])   # success can end the episode before the retreat
+
+
+# ---- subtasks, bboxes, motion reasoning ----------------------------------------------------------------------------
+def test_subtask_sentences_name_the_object_and_the_container(long):
+    for e, sl in episodes(long):
+        for sub, kind, k in zip(long["cot_subtask"][sl], long["segment"][sl], long["segment_target"][sl]):
+            obj, cont = long["target_names"][e][k], long["container_names"][e]
+            into = "onto" if cont.endswith("plate") else "into"
+            assert sub == "Subtask: " + {"reach": f"reach toward the {obj}", "grasp": f"grasp the {obj}",
+                                         "carry": f"carry the {obj} toward the {cont}",
+                                         "release": f"release the {obj} {into} the {cont}",
+                                         "retreat": f"retreat from the {cont}"}[kind] + "."
+
+
+def test_bbox_is_the_manipulated_object_normalised_with_4_decimals(long):
+    env = sim.PickPlaceEnv("long")
+    env.reset(seed=0)    # the camera is fixed, so any episode's projection maps the stored positions
+    T = len(long["segment"])
+    centre = env.project(long["object_pos"][np.arange(T), long["segment_target"]]) / 64    # (T, 2) in [0, 1]
+    box = long["bbox"]
+    assert ((box[:, :2] <= centre) & (centre <= box[:, 2:])).all()
+    for text, b in zip(long["cot_bbox"], box):
+        assert re.fullmatch(r"BBox: \[(\d\.\d{4}) (\d\.\d{4}) (\d\.\d{4}) (\d\.\d{4})\]\.", text)
+        assert np.allclose([float(v) for v in text[7:-2].split()], b, atol=5e-5)
+
+
+def test_direction_words_follow_the_world_frame():
+    w = lambda d: data.direction_words(d, 0.01)
+    assert w([0, 0.05, -0.05]) == "forward and lower"
+    assert w([-0.03, 0.03, 0]) == "forward-left"
+    assert w([0.02, -0.02, 0.02]) == "backward-right and upper"
+    assert w([0, 0, 0.03]) == "upper"
+    assert w([0.005, -0.004, 0.009]) == "still"                 # inside the dead zone
+    assert w([0.06, 0.015, 0]) == "right"                       # a minor axis (< 1/3 of the largest) is not named
+
+
+def test_left_is_image_left_and_forward_is_image_up():
+    env = sim.PickPlaceEnv("single")
+    env.reset(seed=0)
+    p = np.array([0.0, 0.0, 0.05])
+    (u, v), (u_left, _), (_, v_fwd), (_, v_up) = env.project([p, p - [0.05, 0, 0], p + [0, 0.05, 0], p + [0, 0, 0.05]])
+    assert u_left < u and v_fwd < v and v_up < v    # columns grow to the right, rows downward
+
+
+def hand_made_trajectory():
+    """reach forward-left and down (t 0-5), close while holding still (6-8), carry backward-right (9-14),
+    open while holding still (15-17), retreat up (18-20)."""
+    moves = ([(-0.01, 0.01, -0.01)] * 6 + [(0, 0, 0)] * 3 + [(0.015, -0.015, 0)] * 6 + [(0, 0, 0)] * 3
+             + [(0, 0, 0.015)] * 3)
+    ee = np.cumsum([(0.0, 0.0, 0.1)] + moves, axis=0)[:-1]          # ee[t + 1] - ee[t] = moves[t]
+    T = len(ee)
+    close = np.array([0] * 6 + [1] * 9 + [0] * 6, bool)
+    opening = np.r_[[1.0] * 6, 1.0, 0.7, [0.5] * 8, 0.6, 0.75, [1.0] * 3]
+    states = np.c_[ee, opening].astype(np.float32)
+    actions = np.c_[np.zeros((T, 3)), np.where(close, 1.0, -1.0)].astype(np.float32)
+    obj = np.repeat(ee[6][None, None], T, 0)                           # (T, 1, 3): the object at the grasp
+    return data.annotate(states, actions, obj, np.tile([0.1, 0.2, 0.3, 0.4], (T, 1, 1)), ["red cube"], "blue bowl")
+
+
+def test_motion_reasoning_on_a_hand_made_trajectory():
+    ann = hand_made_trajectory()
+    segs = [(s, i) for i, s in enumerate(ann["segment"]) if i == 0 or s != ann["segment"][i - 1]]
+    assert segs == [("reach", 0), ("grasp", 6), ("carry", 9), ("release", 15), ("retreat", 18)]
+    r = ann["cot_reasoning"]
+    assert r[0] == ("Reasoning: globally the gripper should progress forward-left and lower, locally it is moving "
+                    "forward-left and lower; the gripper is open.")
+    assert r[6] == "Reasoning: globally the gripper should stay still, locally it is still; the gripper is closing."
+    assert r[9] == ("Reasoning: globally the gripper should progress backward-right, locally it is moving "
+                    "backward-right; the gripper is closed.")
+    assert r[16] == "Reasoning: globally the gripper should stay still, locally it is still; the gripper is opening."
+    assert r[18] == ("Reasoning: globally the gripper should progress upper, locally it is moving upper; "
+                     "the gripper is open.")
+    assert ann["cot_subtask"][9] == "Subtask: carry the red cube toward the blue bowl."
+    assert ann["cot_bbox"][0] == "BBox: [0.1000 0.2000 0.3000 0.4000]."
+
+
+# ---- tokenizers on the data ----------------------------------------------------------------------------------------
+def all_texts(d):
+    return [data.prompt_text(s) for s in d["instructions"]] + [s for p in data.part_texts(d) for s in np.unique(p)]
+
+
+def test_text_tokenizer_is_exact_on_every_annotation(toks, single, long):
+    tok, _ = toks
+    for s in all_texts(single) + all_texts(long):       # long's words ("then") are unseen: character fallback
+        assert tok.decode(tok.encode(s)) == s
+
+
+def test_fast_round_trip_on_held_out_chunks(single):
+    chunks = data.action_chunks(single["actions"], single["episode_starts"])
+    train = single["episode"] < 6
+    fast = data.FastTokenizer(scale=10).fit(chunks[train])
+    held = fast.normalize(chunks[~train])
+    err = np.stack([fast.decode(ids, 8, 4) - c for ids, c in zip(fast.encode_batch(held), held)])
+    assert np.sqrt((err ** 2).mean(axis=(1, 2))).max() <= 0.5 / fast.scale   # rounding error, DCT is orthonormal
+    assert (np.abs(err) > 1 / fast.scale).mean() <= 1e-3
+    assert np.mean([len(i) for i in fast.encode_batch(held)]) < 8 * 4
+
+
+# ---- sequences -----------------------------------------------------------------------------------------------------
+def dataset(single, toks, mode, **kw):
+    return data.SequenceDataset(single, *toks, mode=mode, **kw)
+
+
+def row_text(tok, batch, r, mask=None):
+    keep = batch["types"][r] != PAD if mask is None else batch[mask][r]
+    return tok.decode(batch["tokens"][r][keep].tolist())
+
+
+def parts(single, t):
+    return [str(single[k][t]) for k in ("cot_subtask", "cot_bbox", "cot_reasoning")]
+
+
+@pytest.mark.parametrize("mode", ["stage1", ("stage2", 1), ("stage2", 2), ("stage2", 3), "stage3", "nocot"])
+def test_stage_sequences_have_the_documented_layout(mode, single, toks):
+    tok, fast = toks
+    t = 20
+    b = dataset(single, toks, mode).batch([t])
+    p = parts(single, t)
+    k = {"stage1": 0, "stage3": 3, "nocot": 0}.get(mode, mode[1])
+    think = "" if mode in ("stage1", "nocot") else "<|start_of_thinking|>" + "<|thinking|>" * k + "<|end_of_thinking|>"
+    cot = " ".join(p) if mode == "stage1" else "".join(" " + x for x in p[k:]) if mode != "nocot" else ""
+    img_next = "" if mode == "nocot" else "<img_next>" * 16
+    fast_ids = tok.encode_actions(fast.encode(fast.normalize(data.action_chunks(
+        single["actions"], single["episode_starts"])[t])))
+    act_text = "".join(f"<act_{i - tok.action_offset}>" for i in fast_ids)
+    actions = "" if mode == "stage3" else " Action:" + act_text + "<eos>"
+    prompt = "<bos>" + data.prompt_text(single["instructions"][single["episode"][t]])
+    assert row_text(tok, b, 0) == prompt + think + cot + img_next + actions
+    # loss masks: exactly the explicit CoT text plus the end-of-CoT <img_next> target, and the FAST tokens + EOS
+    assert row_text(tok, b, 0, "cot_mask") == (cot + "<img_next>" if cot else "")
+    assert b["tokens"][0][b["act_mask"][0]].tolist() == ([] if mode == "stage3" else fast_ids + [tok.eos_id])
+    assert (b["act_mask"] == (b["types"] == ACT)).all()
+    assert ((b["types"] == THINK).sum().item()) == (0 if mode in ("stage1", "nocot") else k)
+
+
+def test_stage2_k1_has_no_subtask_text_but_bbox_and_reasoning(single, toks):
+    text = row_text(toks[0], dataset(single, toks, ("stage2", 1)).batch([5]), 0)
+    assert "Subtask" not in text and "BBox: [" in text and "Reasoning: " in text
+
+
+def test_stage2_k3_has_no_cot_text(single, toks):
+    b = dataset(single, toks, ("stage2", 3)).batch([5, 30])
+    text = row_text(toks[0], b, 0)
+    assert not any(w in text for w in ("Subtask", "BBox", "Reasoning")) and not b["cot_mask"].any()
+
+
+def test_roles_mark_each_cot_part_and_the_latent_that_replaced_it(single, toks):
+    tok = toks[0]
+    b = dataset(single, toks, ("stage2", 1)).batch([5])
+    role, types = b["role"][0], b["types"][0]
+    assert role[types == THINK].tolist() == [1]
+    for r, start in ((2, " BBox"), (3, " Reasoning")):
+        assert tok.decode(b["tokens"][0][role == r].tolist()).startswith(start)
+    b3 = dataset(single, toks, "stage3").batch([5])
+    assert b3["role"][0][b3["types"][0] == THINK].tolist() == [1, 2, 3]
+
+
+def test_img_next_and_actions_flags(single, toks):
+    b = dataset(single, toks, ("stage2", 3), img_next=False).batch([5])
+    assert not (b["types"] == IMG_NEXT).any() and (b["types"] == ACT).any()
+    b = dataset(single, toks, "nocot", img_next=True).batch([5])       # the "latent visual only" ablation
+    assert (b["types"] == IMG_NEXT).sum() == 16 and not (b["types"] == THINK).any()
+    b = dataset(single, toks, "stage3").batch([5])
+    assert not (b["types"] == ACT).any() and (b["types"][0][-16:] == IMG_NEXT).all()
+    with pytest.raises(ValueError, match="mode"):
+        dataset(single, toks, ("stage2", 4))
+
+
+def test_collate_aligns_the_cot_start_and_thinking_tokens_across_the_batch(single, toks):
+    tok = toks[0]
+    lengths = [len(data.prompt_ids(tok, s)) for s in single["instructions"]]
+    short, longest = int(np.argmin(lengths)), int(np.argmax(lengths))
+    assert lengths[short] < lengths[longest]
+    idx = [single["episode_starts"][short], single["episode_starts"][longest]]
+    b = dataset(single, toks, ("stage2", 2)).batch(idx)
+    types, tokens = b["types"], b["tokens"]
+    assert (types == THINK).sum(1).tolist() == [2, 2]
+    assert ((types == THINK)[0] == (types == THINK)[1]).all()
+    P = max(lengths)
+    assert (tokens[:, P] == tok.start_think_id).all()                      # first token after " @ " in one column
+    assert (types[:, P] == TEXT).all() and (types[:, P + 3] == TEXT).all()  # the markers are TEXT, not THINK
+    assert (tokens[:, P + 3] == tok.end_think_id).all()
+    gap = P - lengths[short]
+    assert (types[0, :gap] == PAD).all() and (tokens[0, :gap] == tok.pad_id).all() and tokens[0, gap] == tok.bos_id
+    right = types[:, P:] == PAD                                            # right padding only at the end
+    assert all(np.all(np.diff(r.numpy().astype(int)) >= 0) for r in right)
+
+
+def test_frames_state_and_action_chunks(single, toks):
+    _, fast = toks
+    starts = single["episode_starts"]
+    last, t = starts[1] - 1, 3
+    nxt = dataset(single, toks, "stage1").batch([t, last])
+    end = dataset(single, toks, "stage1", future="chunk_end").batch([t, last])
+    imgs = single["images"]
+    assert (nxt["image"][0].numpy() == imgs[t]).all() and (nxt["image_next"][0].numpy() == imgs[t + 1]).all()
+    assert (end["image_next"][0].numpy() == imgs[t + 8]).all()
+    assert (nxt["image_next"][1].numpy() == imgs[last]).all() and (end["image_next"][1].numpy() == imgs[last]).all()
+    assert np.allclose(nxt["state"][0].numpy(), data.normalize_state(single["states"][t]))
+    assert nxt["state"].abs().max() <= 1 and nxt["actions"].shape == (2, 8, 4)
+    chunk = fast.unnormalize(nxt["actions"][1].numpy())                   # the last step: padded past the end
+    a = single["actions"][last]
+    assert np.allclose(chunk[0], fast.unnormalize(fast.normalize(a)), atol=1e-5)
+    assert np.allclose(chunk[1:, :3], 0, atol=1e-5) and np.allclose(chunk[1:, 3], chunk[0, 3])
+
+
+def test_a_batch_of_32_is_cheap(single, toks):
+    ds = dataset(single, toks, "stage1")
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        ds.batch(rng.integers(0, len(ds), 32))
+    assert (time.perf_counter() - t0) / 20 < 0.02       # `python data.py --bench-batch` reports about 1.5 ms
+
+
+# ---- the dataset file ----------------------------------------------------------------------------------------------
+def test_dataset_file_loads_without_pickle(files):
+    with np.load(files["single"], allow_pickle=False) as z:
+        assert int(z["format_version"]) == data.FORMAT_VERSION
+
+
+@pytest.mark.parametrize("damage", ["corrupt", "truncated", "wrong_version", "missing_key"])
+def test_damaged_dataset_files_are_refused_with_what_to_do(damage, files, tmp_path):
+    raw = open(files["single"], "rb").read()
+    path = str(tmp_path / "bad.npz")
+    if damage == "corrupt":
+        open(path, "wb").write(bytes(np.random.default_rng(0).integers(0, 256, 4000, dtype=np.uint8)))
+    elif damage == "truncated":
+        open(path, "wb").write(raw[:len(raw) // 2])
+    else:
+        with np.load(files["single"]) as z:
+            arrays = dict(z)
+        if damage == "wrong_version":
+            arrays["format_version"] = np.array(data.FORMAT_VERSION + 1)
+        else:
+            del arrays["cot_reasoning"]
+        np.savez(path, **arrays)
+    with pytest.raises(ValueError, match="python data.py"):
+        data.load_dataset(path)
+
+
+def test_missing_dataset_file_says_how_to_make_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="python data.py"):
+        data.load_dataset(str(tmp_path / "nope.npz"))
