@@ -1,0 +1,283 @@
+"""Stage I: explicit CoT fine-tuning (paper, section "Training Procedures", Stage I).
+
+The model reads [image] [state] instruction " @ " and learns, by teacher forcing, to write the textual CoT
+("Subtask: ... BBox: [...]. Reasoning: ..."), to predict the 16 visual latents of a future frame at the
+<img_next> positions, and to emit the FAST tokens of the action chunk:
+
+    L = L_cot + 0.1 * L_vis + L_act_dis          (paper, appendix table "Hyperparameter settings")
+
+L_vis is the L1 distance to the EMA target encoder's latents of the future frame; the target is updated every
+`ema_every` steps by theta_bar = tau_v * theta_bar + (1 - tau_v) * theta. AdamW, cosine schedule with 10% warm-up.
+
+    python data.py --suite single --episodes 200 --out data/single.npz   # once
+    python stage1_explicit.py                  # writes runs/stage1/ckpt.pt and runs/stage1/metrics.jsonl
+    python stage1_explicit.py --quick          # a smoke run in seconds
+
+This file also holds the training loop that Stages II and III import (config parsing, the schedule, progress
+lines, metrics, checkpoints), so the three stages share one copy of it.
+"""
+import ast
+import argparse
+import inspect
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+
+import data
+from model import (LaRAVLA, ModelConfig, build_model, count_params, load_checkpoint, load_tokenizers, save_checkpoint,
+                   vlm_losses)
+
+
+@dataclass
+class Args:
+    data: str = "data/single.npz"
+    """dataset file written by data.py (the training split)"""
+    out: str = "runs/stage1"
+    """output folder: ckpt.pt and metrics.jsonl"""
+    steps: int = 1500
+    """optimizer steps (the paper: 5k on LIBERO with a 2B VLM; scaled to two CPU cores)"""
+    batch_size: int = 32
+    """samples per step (the paper: 12 per GPU)"""
+    lr: float = 1e-3
+    """peak learning rate (the paper's 1e-5 is for fine-tuning a pretrained VLM; this one trains from scratch)"""
+    weight_decay: float = 0.01
+    """AdamW weight decay"""
+    warmup: float = 0.1
+    """fraction of the steps spent in linear warm-up before the cosine decay (paper: 0.1)"""
+    grad_clip: float = 1.0
+    """clip the global gradient norm to this value"""
+    w_vis: float = 0.1
+    """weight of L_vis (paper: 0.1 in Stage I)"""
+    tau_v: float = 0.99
+    """EMA decay of the img_next target encoder (paper: tau_v)"""
+    ema_every: int = 1
+    """update the EMA target every this many steps"""
+    ema: bool = True
+    """EMA target for L_vis; --no-ema uses the online encoder itself under a stop-gradient (tau_v = 0, ablation)"""
+    img_next: bool = True
+    """put the 16 <img_next> tokens in the sequence and train L_vis (--no-img-next: ablation)"""
+    cot: str = "explicit"
+    """'explicit': textual CoT in the sequence; 'none': no CoT at all (the no-CoT baseline)"""
+    future: str = "next"
+    """which frame the img_next latents predict: 'next' (t+1, as in the paper) or 'chunk_end' (t+horizon)"""
+    horizon: int = 8
+    """action chunk length H (paper: 8 on LIBERO)"""
+    d_model: int = 128
+    """transformer width"""
+    n_layer: int = 4
+    """transformer depth"""
+    n_head: int = 4
+    """attention heads"""
+    seed: int = 0
+    """seed for torch, numpy and the batch sampler"""
+    device: str = "auto"
+    """'auto' (cuda if available), 'cpu' or 'cuda'"""
+    threads: int = 2
+    """torch CPU threads"""
+    log_every: int = 50
+    """print a progress line and append metrics every this many steps"""
+    resume: bool = False
+    """continue from out/ckpt.pt at its step (same config)"""
+    quick: bool = False
+    """smoke-run preset: a few steps on a small model"""
+
+
+QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Config parsing: every dataclass field becomes a flag whose --help is the docstring under the field
+# ----------------------------------------------------------------------------------------------------------------
+def field_docs(cls):
+    """{field name: the docstring written under it} read from the class source."""
+    docs, body = {}, ast.parse(inspect.getsource(cls)).body[0].body
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = nxt.value.value
+    return docs
+
+
+def parse_config(cls, argv=None, quick=None):
+    """Build an argparse parser from the dataclass `cls`; `--quick` applies the `quick` preset (explicit flags win)."""
+    p = argparse.ArgumentParser(description=sys.modules[cls.__module__].__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    docs = field_docs(cls)
+    for f in fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=docs.get(f.name, ""))
+        else:
+            typ = {"int": int, "float": float, "str": str}.get(f.type, f.type)
+            p.add_argument(flag, type=typ, default=None, help=f"{docs.get(f.name, '')} (default: {f.default})")
+    given = {k: v for k, v in vars(p.parse_args(argv)).items() if v is not None}
+    base = cls(**(quick or {})) if given.get("quick") else cls()
+    return cls(**{**asdict(base), **given})
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The shared loop pieces
+# ----------------------------------------------------------------------------------------------------------------
+def setup(args):
+    """Seeds, threads and the device; returns the torch device."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    if args.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda asked for, but torch sees no CUDA device: use --device cpu")
+    return torch.device(args.device)
+
+
+def cosine_lr(step, total, warmup):
+    """Multiplier of the peak learning rate: linear warm-up over `warmup` of the steps, then cosine to zero."""
+    n_warm = max(1, int(warmup * total))
+    if step < n_warm:
+        return (step + 1) / n_warm
+    return 0.5 * (1 + math.cos(math.pi * (step - n_warm) / max(1, total - n_warm)))
+
+
+def make_optimizer(groups, weight_decay):
+    """AdamW over parameter groups [(params, peak_lr), ...]; each group remembers its peak as 'base_lr'."""
+    opt = torch.optim.AdamW([{"params": [p for p in ps if p.requires_grad], "lr": lr, "base_lr": lr}
+                             for ps, lr in groups], weight_decay=weight_decay)
+    return opt
+
+
+def to_device(batch, device):
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+class Sampler:
+    """Random batches of a data.SequenceDataset from a seeded generator (the same seed gives the same batches)."""
+
+    def __init__(self, dataset, batch_size, seed):
+        self.dataset, self.batch_size = dataset, batch_size
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self):
+        idx = self.rng.integers(0, len(self.dataset), self.batch_size)
+        return self.dataset.batch(idx)
+
+
+class Progress:
+    """One line per interval, `step 100/1500: L_cot 1.23, ... 45 ms/step, 1m03s left`, and metrics.jsonl."""
+
+    def __init__(self, out_dir, total, every, start=0, name=""):
+        os.makedirs(out_dir, exist_ok=True)
+        self.path, self.total, self.every, self.name = os.path.join(out_dir, "metrics.jsonl"), total, every, name
+        self.sums, self.n, self.t0, self.last = {}, 0, time.time(), {}
+        if start == 0 and os.path.exists(self.path):
+            os.remove(self.path)  # a fresh run starts a fresh log; a resumed one appends
+
+    def log(self, step, terms, **extra):
+        for k, v in terms.items():
+            self.sums[k] = self.sums.get(k, 0.0) + float(v)
+        self.n += 1
+        if (step + 1) % self.every and step + 1 != self.total:
+            return
+        ms = 1000 * (time.time() - self.t0) / self.n
+        self.last = {k: v / self.n for k, v in self.sums.items()}
+        left = ms * (self.total - step - 1) / 1000
+        terms_s = ", ".join(f"{k} {v:.4f}" for k, v in self.last.items())
+        print(f"{self.name}step {step + 1}/{self.total}: {terms_s}, {ms:.0f} ms/step, "
+              f"{int(left // 60)}m{int(left % 60):02d}s left", flush=True)
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"step": step + 1, **self.last, "ms_per_step": ms, **extra}) + "\n")
+        self.sums, self.n, self.t0 = {}, 0, time.time()
+
+
+def train_steps(opt, loss_fn, params, n_steps, args, progress, start=0, schedule_total=None, offset=0,
+                after_step=None):
+    """The inner loop shared by the stages: loss_fn(step) -> (loss, {term: value}); AdamW, cosine, clipping.
+    `offset` shifts the printed/logged step (a sub-stage inside a longer stage)."""
+    total = schedule_total or n_steps
+    progress.t0 = time.time()   # time per step excludes the set-up before the loop
+    for step in range(start, n_steps):
+        mult = cosine_lr(step, total, args.warmup)
+        for g in opt.param_groups:
+            g["lr"] = g["base_lr"] * mult
+        loss, terms = loss_fn(step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
+        opt.step()
+        if after_step is not None:
+            after_step(step)
+        progress.log(offset + step, terms, lr=opt.param_groups[0]["lr"])
+
+
+def build_dataset(path, mode, tok, fast, dcfg):
+    """The sequences of one stage/variant of a dataset file (see data.SequenceDataset); dcfg = data_config(...)."""
+    return data.SequenceDataset(data.load_dataset(path), tok, fast, mode=mode, img_next=dcfg["img_next"],
+                                actions=(mode != "stage3"), horizon=dcfg["horizon"], future=dcfg["future"])
+
+
+def tokenizer_state(tok, fast):
+    return {"text": tok.state_dict(), "fast": fast.state_dict()}
+
+
+def data_config(args):
+    return {"img_next": args.img_next, "horizon": args.horizon, "future": args.future, "cot": args.cot}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage I
+# ----------------------------------------------------------------------------------------------------------------
+def stage1_mode(args):
+    if args.cot not in ("explicit", "none"):
+        raise SystemExit(f"--cot {args.cot!r}: use 'explicit' or 'none'")
+    return "stage1" if args.cot == "explicit" else "nocot"
+
+
+def main(argv=None):
+    args = parse_config(Args, argv, QUICK)
+    device = setup(args)
+    ckpt_path = os.path.join(args.out, "ckpt.pt")
+    start, opt_state = 0, None
+    if args.resume:
+        ck = load_checkpoint(ckpt_path, "stage1", hint="run python stage1_explicit.py without --resume")
+        tok, fast = load_tokenizers(ck)
+        model = build_model(ck).to(device)
+        start, opt_state = ck["step"], ck["optimizer"]
+    else:
+        tok, fast = data.build_tokenizers(args.data, horizon=args.horizon)
+        model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=args.d_model, n_layer=args.n_layer,
+                                    n_head=args.n_head, tau_v=args.tau_v)).to(device)
+    dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
+    sample = Sampler(dataset, args.batch_size, args.seed + start)
+    print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = make_optimizer([(params, args.lr)], args.weight_decay)
+    if opt_state is not None:
+        opt.load_state_dict(opt_state)
+
+    def loss_fn(step):
+        terms = vlm_losses(model, to_device(sample(), device))
+        loss = terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"]
+        return loss, {k: v.item() for k, v in terms.items()}
+
+    def after_step(step):
+        if (step + 1) % args.ema_every == 0:
+            model.update_ema(None if args.ema else 0.0)   # None: the model's tau_v
+
+    progress = Progress(args.out, args.steps, args.log_every, start, "stage1 ")
+    model.train()
+    train_steps(opt, loss_fn, params, args.steps, args, progress, start=start, after_step=after_step)
+    save_checkpoint(ckpt_path, "stage1", model=model.state_dict(), model_config=asdict(model.cfg),
+                    tokenizers=tokenizer_state(tok, fast), state_stats=data.STATE_STATS, data_config=data_config(args), args=asdict(args),
+                    step=args.steps, metrics=progress.last, optimizer=opt.state_dict())
+    print(f"stage1: saved {ckpt_path} at step {args.steps}")
+    return progress.last
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Stage II: curriculum replacement of the explicit CoT by thinking latents (paper, "Training Procedures", Stage II).
+
+Starting from the Stage I model, three sub-stages replace one CoT component each by one continuous
+<|thinking|> latent, in the paper's order: sub-stage k = 1 makes the Subtask latent, k = 2 also the BBox,
+k = 3 also the Reasoning (the paper's 2k/2k/2k steps, scaled to our budget). Each latent is the last hidden state of
+the position before it (Coconut), so a sequence with k latents takes k + 1 passes. The loss is
+
+    L = w_cot * L_cot + 0.2 * L_vis + L_act_dis      (paper, appendix table "Hyperparameter settings")
+
+where L_cot covers only the CoT parts still written as text and w_cot is annealed linearly from 1 to 0 over the
+stage, so the model ends on 0.2 L_vis + L_act_dis. The optimizer is reset at each sub-stage (as Coconut does);
+`mix_prob` mixes in batches of earlier sub-stages.
+
+    python stage2_curriculum.py               # loads runs/stage1/ckpt.pt, writes runs/stage2/ckpt.pt
+    python stage2_curriculum.py --quick
+"""
+import os
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+import data
+
+from model import build_model, load_checkpoint, load_tokenizers, save_checkpoint, vlm_losses
+from stage1_explicit import (Progress, Sampler, build_dataset, data_config, make_optimizer, parse_config, setup,
+                             to_device, tokenizer_state, train_steps)
+
+
+@dataclass
+class Args:
+    init: str = "runs/stage1/ckpt.pt"
+    """the Stage I checkpoint to start from"""
+    data: str = "data/single.npz"
+    """dataset file written by data.py (the training split)"""
+    out: str = "runs/stage2"
+    """output folder: ckpt.pt and metrics.jsonl"""
+    steps_per_substage: int = 500
+    """steps of each of the three sub-stages (the paper: 2k/2k/2k on LIBERO)"""
+    batch_size: int = 32
+    """samples per step (the paper: 16)"""
+    lr: float = 5e-4
+    """peak learning rate of each sub-stage (each restarts the cosine schedule with a fresh AdamW)"""
+    weight_decay: float = 0.01
+    """AdamW weight decay"""
+    warmup: float = 0.1
+    """warm-up fraction of each sub-stage's schedule (paper: 0.1)"""
+    grad_clip: float = 1.0
+    """clip the global gradient norm to this value"""
+    w_vis: float = 0.2
+    """weight of L_vis (paper: 0.2 in Stage II)"""
+    anneal_cot: bool = True
+    """anneal the weight of L_cot linearly from 1 to 0 over the stage (--no-anneal-cot keeps it at 1)"""
+    mix_prob: float = 0.0
+    """probability that a batch comes from an earlier sub-stage (k' < k, k' = 0 is the Stage I format)"""
+    ema: bool = True
+    """EMA target for L_vis; --no-ema uses the online encoder under a stop-gradient (ablation)"""
+    ema_every: int = 1
+    """update the EMA target every this many steps"""
+    seed: int = 0
+    """seed for torch, numpy and the batch sampler"""
+    device: str = "auto"
+    """'auto' (cuda if available), 'cpu' or 'cuda'"""
+    threads: int = 2
+    """torch CPU threads"""
+    log_every: int = 50
+    """print a progress line and append metrics every this many steps"""
+    resume: bool = False
+    """continue from out/ckpt.pt after the last finished sub-stage"""
+    quick: bool = False
+    """smoke-run preset: a few steps per sub-stage"""
+
+
+QUICK = dict(steps_per_substage=8, batch_size=8, log_every=4)
+N_SUB = 3  # one thinking latent per CoT component: Subtask, BBox, Reasoning
+
+
+def cot_weight(global_step, total, anneal):
+    return max(0.0, 1.0 - global_step / total) if anneal else 1.0
+
+
+def main(argv=None):
+    args = parse_config(Args, argv, QUICK)
+    device = setup(args)
+    ckpt_path = os.path.join(args.out, "ckpt.pt")
+    if args.resume:
+        ck = load_checkpoint(ckpt_path, "stage2", hint="run python stage2_curriculum.py without --resume")
+        done = ck["substage"]
+    else:
+        ck = load_checkpoint(args.init, "stage1")
+        done = 0
+    model = build_model(ck).to(device)
+    tok, fast = load_tokenizers(ck)
+    dcfg = dict(ck["data_config"])
+    if dcfg["cot"] != "explicit":
+        raise SystemExit(f"{args.init} was trained without CoT (--cot {dcfg['cot']}): Stage II needs a CoT model")
+    datasets = {k: build_dataset(args.data, "stage1" if k == 0 else ("stage2", k), tok, fast, dcfg)
+                for k in range(N_SUB + 1)}
+    rng = np.random.default_rng(args.seed)
+    total = N_SUB * args.steps_per_substage
+    progress = Progress(args.out, total, args.log_every, done * args.steps_per_substage, "stage2 ")
+    model.train()
+    for k in range(done + 1, N_SUB + 1):
+        samplers = {j: Sampler(datasets[j], args.batch_size, args.seed + 100 * k + j) for j in range(k + 1)}
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = make_optimizer([(params, args.lr)], args.weight_decay)       # reset per sub-stage, as Coconut
+        offset = (k - 1) * args.steps_per_substage
+        print(f"stage2: sub-stage {k}/{N_SUB}: {k} thinking latent(s), explicit CoT left: "
+              f"{['Subtask, BBox, Reasoning', 'BBox, Reasoning', 'Reasoning', 'none'][k]}")
+
+        def loss_fn(step, k=k, samplers=samplers, offset=offset):
+            j = k if rng.random() >= args.mix_prob else int(rng.integers(0, k))
+            terms = vlm_losses(model, to_device(samplers[j](), device))
+            w_cot = cot_weight(offset + step, total, args.anneal_cot)
+            loss = w_cot * terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"]
+            return loss, {**{n: v.item() for n, v in terms.items()}, "w_cot": w_cot, "n_think": j}
+
+        def after_step(step):
+            if (step + 1) % args.ema_every == 0:
+                model.update_ema(None if args.ema else 0.0)   # None: the model's tau_v
+
+        train_steps(opt, loss_fn, params, args.steps_per_substage, args, progress, offset=offset,
+                    after_step=after_step)
+        save_checkpoint(ckpt_path, "stage2", model=model.state_dict(), model_config=asdict(model.cfg),
+                        tokenizers=tokenizer_state(tok, fast), state_stats=data.STATE_STATS, data_config=dcfg, args=asdict(args),
+                        stage1_args=ck.get("stage1_args", ck["args"]), substage=k,
+                        step=k * args.steps_per_substage, metrics=progress.last)
+        print(f"stage2: saved {ckpt_path} after sub-stage {k} (step {k * args.steps_per_substage})")
+    return progress.last
+
+
+if __name__ == "__main__":
+    main()

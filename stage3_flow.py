@@ -1,0 +1,155 @@
+"""Stage III: action generation by flow matching (paper, "Training Procedures", Stage III).
+
+The discrete action tokens are dropped. A DiT action expert (alternating cross-attention to the VLM's last
+hidden states and self-attention, adaptive layer norm on the flow time) learns the velocity field that carries
+Gaussian noise to the continuous action chunk:
+
+    a_tau = (1 - tau) * eps + tau * a,   tau ~ U(0, 1)
+    L_act_con = || v(a_tau, tau | h) - (a - eps) ||^2          (paper, eq. for L_act-con)
+
+h is every hidden state of the Stage III sequence
+[image] [state] instruction " @ " <|start_of_thinking|> <|thinking|> x 3 <|end_of_thinking|> [img_next x 16],
+which has no action tokens, in training and at inference alike (the official code conditions on ground-truth action
+positions in training only). Padding is masked in the cross-attention. Two parameter groups: the VLM, and the DiT
+at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone.
+
+    python stage3_flow.py                # loads runs/stage2/ckpt.pt, writes runs/stage3/ckpt.pt
+    python stage3_flow.py --quick
+"""
+import os
+from dataclasses import asdict, dataclass
+
+import torch
+
+import data
+
+from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
+                   load_tokenizers, save_checkpoint)
+from stage1_explicit import Progress, Sampler, build_dataset, make_optimizer, parse_config, setup, to_device, \
+    tokenizer_state, train_steps
+
+
+@dataclass
+class Args:
+    init: str = "runs/stage2/ckpt.pt"
+    """the checkpoint to start from: Stage II (default); a Stage I one with --init-stage stage1 (ablations)"""
+    init_stage: str = "stage2"
+    """which stage wrote --init: 'stage2', or 'stage1' for the ablation variants that skip the curriculum"""
+    data: str = "data/single.npz"
+    """dataset file written by data.py (the training split)"""
+    out: str = "runs/stage3"
+    """output folder: ckpt.pt and metrics.jsonl"""
+    steps: int = 1500
+    """optimizer steps (the paper: 40k on LIBERO)"""
+    batch_size: int = 32
+    """samples per step (the paper: 16)"""
+    lr: float = 1e-4
+    """peak learning rate of the VLM group (the DiT group gets dit_lr_mult times this)"""
+    dit_lr_mult: float = 10.0
+    """the DiT's learning rate over the VLM's (paper: 1e-4 / 1e-5 = 10)"""
+    freeze_vlm: bool = False
+    """train the DiT alone on frozen VLM states"""
+    weight_decay: float = 0.01
+    """AdamW weight decay"""
+    warmup: float = 0.1
+    """fraction of the steps spent in linear warm-up (paper: 0.1)"""
+    grad_clip: float = 1.0
+    """clip the global gradient norm to this value"""
+    dit_d_model: int = 128
+    """DiT width"""
+    dit_layers: int = 4
+    """DiT depth, alternating cross- and self-attention (paper: 16)"""
+    dit_heads: int = 4
+    """DiT attention heads"""
+    n_future: int = 4
+    """learned future tokens in the DiT input (GR00T N1.5)"""
+    flow_steps: int = 4
+    """Euler steps at inference (official code: 4)"""
+    tau_dist: str = "uniform"
+    """flow time distribution in training: 'uniform' (paper) or 'beta' (Beta(1.5, 1))"""
+    seed: int = 0
+    """seed for torch, numpy and the batch sampler"""
+    device: str = "auto"
+    """'auto' (cuda if available), 'cpu' or 'cuda'"""
+    threads: int = 2
+    """torch CPU threads"""
+    log_every: int = 50
+    """print a progress line and append metrics every this many steps"""
+    resume: bool = False
+    """continue from out/ckpt.pt at its step (same config)"""
+    quick: bool = False
+    """smoke-run preset: a few steps on a small DiT"""
+
+
+QUICK = dict(steps=20, batch_size=8, dit_d_model=64, dit_layers=2, log_every=5)
+
+
+def stage3_mode(source_stage, dcfg):
+    """The Stage III sequence for a model trained so far with data config dcfg (ablations keep their format)."""
+    if source_stage == "stage2":
+        return "stage3"
+    return "stage1" if dcfg["cot"] == "explicit" else "nocot"
+
+
+def dit_condition(model, batch):
+    """The DiT's condition: all last hidden states (B, T, d) and the padding mask (B, T) of a Stage III batch."""
+    h, types = model(batch)
+    return h, types == PAD
+
+
+def main(argv=None):
+    args = parse_config(Args, argv, QUICK)
+    device = setup(args)
+    ckpt_path = os.path.join(args.out, "ckpt.pt")
+    if args.resume:
+        ck = load_checkpoint(ckpt_path, "stage3", hint="run python stage3_flow.py without --resume")
+        source = ck["source_stage"]
+    else:
+        if args.init_stage not in ("stage1", "stage2"):
+            raise SystemExit(f"--init-stage {args.init_stage!r}: use 'stage2' or 'stage1'")
+        ck = load_checkpoint(args.init, args.init_stage)
+        source = args.init_stage
+    model = build_model(ck).to(device)
+    tok, fast = load_tokenizers(ck)
+    dcfg = dict(ck["data_config"])
+    dit_cfg = DiTConfig(**ck["dit_config"]) if args.resume else DiTConfig(
+        d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
+        horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist)
+    dit = ActionExpert(dit_cfg).to(device)
+    if args.resume:
+        dit.load_state_dict(ck["dit"])
+    mode = stage3_mode(source, dcfg)
+    dataset = build_dataset(args.data, mode, tok, fast, dcfg)
+    start = ck["step"] if args.resume else 0
+    sample = Sampler(dataset, args.batch_size, args.seed + start)
+    if args.freeze_vlm:
+        model.requires_grad_(False)
+    model.vision_ema.requires_grad_(False)
+    vlm_params = [p for p in model.parameters() if p.requires_grad]
+    groups = [(list(dit.parameters()), args.lr * args.dit_lr_mult)] + ([(vlm_params, args.lr)] if vlm_params else [])
+    opt = make_optimizer(groups, args.weight_decay)
+    if args.resume:
+        opt.load_state_dict(ck["optimizer"])
+    print(f"stage3: {len(dataset)} samples ({mode} sequences), DiT {count_params(dit) / 1e6:.2f}M, "
+          f"VLM {sum(p.numel() for p in vlm_params) / 1e6:.2f}M trainable, device {device}")
+
+    def loss_fn(step):
+        batch = to_device(sample(), device)
+        cond, pad = dit_condition(model, batch)
+        loss = flow_matching_loss(dit, batch["actions"], batch["state"], cond, pad)
+        return loss, {"L_act_con": loss.item()}
+
+    progress = Progress(args.out, args.steps, args.log_every, start, "stage3 ")
+    model.train(not args.freeze_vlm)
+    dit.train()
+    train_steps(opt, loss_fn, list(dit.parameters()) + vlm_params, args.steps, args, progress, start=start)
+    save_checkpoint(ckpt_path, "stage3", model=model.state_dict(), model_config=asdict(model.cfg),
+                    dit=dit.state_dict(), dit_config=asdict(dit_cfg), tokenizers=tokenizer_state(tok, fast), state_stats=data.STATE_STATS,
+                    data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
+                    metrics=progress.last, optimizer=opt.state_dict())
+    print(f"stage3: saved {ckpt_path} at step {args.steps}")
+    return progress.last
+
+
+if __name__ == "__main__":
+    main()

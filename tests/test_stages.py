@@ -1,0 +1,125 @@
+"""The three training stages on small real data from the sim: each trained loss term falls, the curriculum puts the
+right number of thinking tokens in, Stage III beats its untrained self, and a stage resumes from its checkpoint."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import stage1_explicit
+import stage2_curriculum
+import stage3_flow
+from model import load_checkpoint
+
+SMALL = ["--d-model", "64", "--n-layer", "2", "--batch-size", "16", "--threads", "2"]
+
+
+def metrics(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def first_last(rows, key, n=2):
+    vals = [r[key] for r in rows]
+    return np.mean(vals[:n]), np.mean(vals[-n:])
+
+
+@pytest.fixture(scope="module")
+def stage1_run(sim_dataset, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("runs") / "stage1")
+    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "200", "--lr", "3e-3", "--log-every", "10",
+                          *SMALL])
+    return out
+
+
+@pytest.fixture(scope="module")
+def stage2_run(sim_dataset, stage1_run):
+    out = os.path.join(os.path.dirname(stage1_run), "stage2")
+    stage2_curriculum.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--out", out,
+                            "--steps-per-substage", "40", "--lr", "2e-3", "--log-every", "10", "--batch-size", "16"])
+    return out
+
+
+def test_stage1_every_loss_term_falls(stage1_run):
+    rows = metrics(stage1_run)
+    assert rows[-1]["step"] == 200
+    for key, ratio in (("L_cot", 0.6), ("L_act_dis", 0.75), ("L_vis", 0.75)):
+        first, last = first_last(rows, key)
+        assert last < ratio * first, f"{key}: {first:.3f} -> {last:.3f}"
+
+
+def test_stage2_curriculum_thinking_tokens_and_cot_loss(stage2_run):
+    rows = metrics(stage2_run)
+    assert [r["step"] for r in rows] == list(range(10, 121, 10))
+    for r in rows:                           # sub-stage k = 1, 2, 3 over steps 1-40, 41-80, 81-120
+        k = (r["step"] - 1) // 40 + 1
+        assert r["n_think"] == k, f"step {r['step']}: {r['n_think']} thinking tokens in sub-stage {k}"
+        if k == 3:
+            assert r["L_cot"] == 0.0           # nothing is explicit any more
+        else:
+            assert r["L_cot"] > 0.0
+    assert rows[-1]["w_cot"] < 0.1 < rows[0]["w_cot"]   # annealed toward zero
+
+
+def test_stage2_remaining_losses_fall(stage2_run):
+    rows = metrics(stage2_run)
+    subs = [rows[0:4], rows[4:8], rows[8:12]]              # 4 log lines per sub-stage
+    for k, sub in enumerate(subs, 1):
+        assert sub[-1]["L_act_dis"] < sub[0]["L_act_dis"], f"L_act_dis did not fall in sub-stage {k}"
+        if k < 3:
+            assert sub[-1]["L_cot"] < 0.8 * sub[0]["L_cot"], f"the explicit L_cot did not fall in sub-stage {k}"
+    first, last = rows[0]["L_act_dis"], rows[-1]["L_act_dis"]
+    assert last < 0.95 * first, f"L_act_dis over Stage II: {first:.3f} -> {last:.3f}"
+
+
+def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_run, tmp_path):
+    out = str(tmp_path / "stage3")
+    init = os.path.join(stage2_run, "ckpt.pt")
+    args = ["--data", sim_dataset, "--init", init, "--out", out, "--lr", "1e-3", "--log-every", "10",
+            "--batch-size", "16", "--dit-d-model", "64", "--dit-layers", "2"]
+    stage3_flow.main(args + ["--steps", "150"])
+    first, last = first_last(metrics(out), "L_act_con")
+    assert last < 0.7 * first, f"L_act_con: {first:.3f} -> {last:.3f}"
+    trained = sample_error(os.path.join(out, "ckpt.pt"), sim_dataset)
+    stage3_flow.main(args + ["--steps", "1", "--lr", "0", "--out", str(tmp_path / "untrained")])
+    untrained = sample_error(str(tmp_path / "untrained" / "ckpt.pt"), sim_dataset)
+    assert trained < 0.8 * untrained, f"sample error trained {trained:.3f} vs untrained {untrained:.3f}"
+
+
+def sample_error(ckpt, dataset, n=64):
+    """Mean L2 distance between DiT samples and the ground-truth normalised chunks of n training samples."""
+    from model import ActionExpert, DiTConfig, build_model, euler_sample, load_tokenizers
+    import data
+    ck = load_checkpoint(ckpt, "stage3")
+    model, (tok, fast) = build_model(ck).eval(), load_tokenizers(ck)
+    dit = ActionExpert(DiTConfig(**ck["dit_config"])).eval()
+    dit.load_state_dict(ck["dit"])
+    ds = data.SequenceDataset(data.load_dataset(dataset), tok, fast, mode="stage3")
+    b = ds.batch(np.random.default_rng(0).choice(len(ds), n, replace=False))
+    torch.manual_seed(0)
+    with torch.no_grad():
+        cond, pad = stage3_flow.dit_condition(model, b)
+        a = euler_sample(lambda x, t: dit(x, t, b["state"], cond, pad), torch.randn_like(b["actions"]), 4)
+    return float((a - b["actions"]).norm(dim=-1).mean())
+
+
+def test_resume_continues_from_the_checkpoint_step(sim_dataset, tmp_path):
+    out = str(tmp_path / "stage1")
+    base = ["--data", sim_dataset, "--out", out, "--log-every", "2", "--quick"]
+    stage1_explicit.main(base + ["--steps", "4"])
+    stage1_explicit.main(base + ["--steps", "8", "--resume"])
+    steps = [r["step"] for r in metrics(out)]
+    assert steps == [2, 4, 6, 8]                        # continued at step 5, did not start over
+    assert load_checkpoint(os.path.join(out, "ckpt.pt"), "stage1")["step"] == 8
+
+
+def test_missing_corrupt_and_wrong_stage_checkpoints_are_refused(sim_dataset, stage1_run, tmp_path):
+    with pytest.raises(FileNotFoundError, match="run python stage1_explicit.py first"):
+        stage2_curriculum.main(["--data", sim_dataset, "--init", str(tmp_path / "nope.pt"), "--quick"])
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        stage2_curriculum.main(["--data", sim_dataset, "--init", str(bad), "--quick"])
+    with pytest.raises(ValueError, match="from stage1, expected stage2"):
+        stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--quick"])
