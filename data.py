@@ -268,7 +268,10 @@ def save_dataset(path, episodes, suite):
 
 def load_dataset(path):
     """The arrays of a dataset file as a dict (plus "episode": the episode index of every step).
+    Several files separated by commas ("data/single.npz,data/long.npz") are concatenated into one.
     A missing, corrupt, truncated or wrong-version file raises with what to do."""
+    if "," in path:
+        return merge_datasets([load_dataset(p) for p in path.split(",")])
     if not os.path.exists(path):
         raise FileNotFoundError(f"dataset {path} not found: {regenerate_hint(path)}")
     try:
@@ -289,6 +292,26 @@ def load_dataset(path):
                          f"{regenerate_hint(path)}")
     d["episode"] = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
     return d
+
+
+def merge_datasets(ds):
+    """Concatenate loaded datasets (e.g. the single and long suites) episode by episode. Per-target arrays of the
+    single suite (one target) are padded to the long suite's two targets with NaN (numbers) or "" (names)."""
+    def cat(key):
+        arrays = [d[key] for d in ds]
+        if arrays[0].ndim < 2 or key == "images":
+            return np.concatenate(arrays)
+        width = max(a.shape[1] for a in arrays)
+        fill = "" if arrays[0].dtype.kind == "U" else np.nan
+        return np.concatenate([np.pad(a, [(0, 0), (0, width - a.shape[1])] + [(0, 0)] * (a.ndim - 2),
+                                      constant_values=fill) for a in arrays])
+    out = {k: cat(k) for k in PER_STEP + PER_EPISODE}
+    offsets = np.cumsum([0] + [d["episode_starts"][-1] for d in ds])
+    out["episode_starts"] = np.concatenate([[0]] + [d["episode_starts"][1:] + o for d, o in zip(ds, offsets)])
+    out["suite"] = np.array(",".join(str(d["suite"]) for d in ds))
+    out["format_version"] = np.array(FORMAT_VERSION)
+    out["episode"] = np.repeat(np.arange(len(out["seeds"])), np.diff(out["episode_starts"]))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -490,7 +513,7 @@ def bench_batch(path, batch_size=32, n=200):
               f"pre-tokenising {len(ds)} samples took {t_init:.1f}s")
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", default="single", choices=["single", "long"], help="task suite to collect")
     p.add_argument("--episodes", type=int, default=200, help="successful episodes to keep")
@@ -500,7 +523,7 @@ def main():
                    help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
     p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")
     p.add_argument("--bench-batch", metavar="NPZ", help="time building batches of 32 from a dataset file, then exit")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.fast_report:
         return fast_report(args.fast_report)
     if args.bench_batch:

@@ -302,23 +302,32 @@ class ModelConfig:
 
 
 class VisionEncoder(nn.Module):
-    """uint8 image (B, H, W, 3) -> (B, Nv, d) visual tokens: a small conv net, pooled to a grid, then a projector."""
+    """uint8 image (B, H, W, 3) -> (B, Nv, d) visual tokens: a small conv net down to a grid, then a projector.
+
+    Two coordinate channels (CoordConv) and learned strided downsampling (not average pooling) keep where things
+    are: with 16 tokens for a 64 x 64 image each token covers 16 x 16 pixels, and the objects are about 6 px wide."""
 
     def __init__(self, cfg):
         super().__init__()
         d, self.grid = cfg.d_model, int(math.isqrt(cfg.n_vis))
         assert self.grid ** 2 == cfg.n_vis, "n_vis must be a square number"
         self.conv = nn.Sequential(
-            nn.Conv2d(3, 32, 4, stride=2, padding=1), nn.GELU(),   # 64 -> 32
-            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),  # 32 -> 16
-            nn.Conv2d(64, d, 3, stride=2, padding=1), nn.GELU(),   # 16 -> 8
+            nn.Conv2d(5, 32, 4, stride=2, padding=1), nn.GELU(),    # 64 -> 32 (RGB + x, y coordinates)
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),   # 32 -> 16
+            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.GELU(),  # 16 -> 8
+            nn.Conv2d(128, d, 3, stride=2, padding=1), nn.GELU(),   # 8 -> 4
         )
         self.proj = nn.Linear(d, d)  # the "projector" into the transformer's width
 
     def forward(self, image):
+        B, H, W, _ = image.shape
         x = image.permute(0, 3, 1, 2).float() / 127.5 - 1.0        # (B, 3, H, W) in [-1, 1]
-        x = self.conv(x)                                           # (B, d, H/8, W/8)
-        x = F.adaptive_avg_pool2d(x, self.grid)                    # (B, d, g, g)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
+                                indexing="ij")
+        x = torch.cat([x, xs.expand(B, 1, H, W), ys.expand(B, 1, H, W)], 1)   # (B, 5, H, W)
+        x = self.conv(x)                                           # (B, d, H/16, W/16)
+        if x.shape[-1] != self.grid:                               # other image sizes: pool to the grid
+            x = F.adaptive_avg_pool2d(x, self.grid)
         return self.proj(x.flatten(2).transpose(1, 2))             # (B, Nv, d)
 
 

@@ -37,15 +37,15 @@ from model import (LaRAVLA, ModelConfig, build_model, count_params, load_checkpo
 
 @dataclass
 class Args:
-    data: str = "data/single.npz"
-    """dataset file written by data.py (the training split)"""
+    data: str = "data/single.npz,data/long.npz"
+    """dataset file(s) written by data.py, comma-separated (the training split)"""
     out: str = "runs/stage1"
     """output folder: ckpt.pt and metrics.jsonl"""
-    steps: int = 1500
+    steps: int = 3000
     """optimizer steps (the paper: 5k on LIBERO with a 2B VLM; scaled to two CPU cores)"""
-    batch_size: int = 32
-    """samples per step (the paper: 12 per GPU)"""
-    lr: float = 1e-3
+    batch_size: int = 16
+    """samples per step (the paper: 12)"""
+    lr: float = 2e-3
     """peak learning rate (the paper's 1e-5 is for fine-tuning a pretrained VLM; this one trains from scratch)"""
     weight_decay: float = 0.01
     """AdamW weight decay"""

@@ -31,15 +31,15 @@ from stage1_explicit import (Progress, Sampler, build_dataset, data_config, make
 class Args:
     init: str = "runs/stage1/ckpt.pt"
     """the Stage I checkpoint to start from"""
-    data: str = "data/single.npz"
-    """dataset file written by data.py (the training split)"""
+    data: str = "data/single.npz,data/long.npz"
+    """dataset file(s) written by data.py, comma-separated (the training split)"""
     out: str = "runs/stage2"
     """output folder: ckpt.pt and metrics.jsonl"""
     steps_per_substage: int = 500
     """steps of each of the three sub-stages (the paper: 2k/2k/2k on LIBERO)"""
-    batch_size: int = 32
+    batch_size: int = 16
     """samples per step (the paper: 16)"""
-    lr: float = 5e-4
+    lr: float = 1e-3
     """peak learning rate of each sub-stage (each restarts the cosine schedule with a fresh AdamW)"""
     weight_decay: float = 0.01
     """AdamW weight decay"""

@@ -35,15 +35,15 @@ class Args:
     """the checkpoint to start from: Stage II (default); a Stage I one with --init-stage stage1 (ablations)"""
     init_stage: str = "stage2"
     """which stage wrote --init: 'stage2', or 'stage1' for the ablation variants that skip the curriculum"""
-    data: str = "data/single.npz"
-    """dataset file written by data.py (the training split)"""
+    data: str = "data/single.npz,data/long.npz"
+    """dataset file(s) written by data.py, comma-separated (the training split)"""
     out: str = "runs/stage3"
     """output folder: ckpt.pt and metrics.jsonl"""
-    steps: int = 1500
+    steps: int = 2000
     """optimizer steps (the paper: 40k on LIBERO)"""
-    batch_size: int = 32
+    batch_size: int = 16
     """samples per step (the paper: 16)"""
-    lr: float = 1e-4
+    lr: float = 2e-4
     """peak learning rate of the VLM group (the DiT group gets dit_lr_mult times this)"""
     dit_lr_mult: float = 10.0
     """the DiT's learning rate over the VLM's (paper: 1e-4 / 1e-5 = 10)"""

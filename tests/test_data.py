@@ -342,3 +342,18 @@ def test_damaged_dataset_files_are_refused_with_what_to_do(damage, files, tmp_pa
 def test_missing_dataset_file_says_how_to_make_it(tmp_path):
     with pytest.raises(FileNotFoundError, match="python data.py"):
         data.load_dataset(str(tmp_path / "nope.npz"))
+
+
+def test_single_and_long_files_merge_episode_by_episode(sim_dataset, tmp_path):
+    long_path = str(tmp_path / "long.npz")
+    data.save_dataset(long_path, data.collect("long", 2, seed_start=0, verbose=False), "long")
+    a, b = data.load_dataset(sim_dataset), data.load_dataset(long_path)
+    m = data.load_dataset(f"{sim_dataset},{long_path}")
+    assert len(m["seeds"]) == len(a["seeds"]) + len(b["seeds"])
+    assert len(m["images"]) == m["episode_starts"][-1] == len(a["images"]) + len(b["images"])
+    first_long = m["episode_starts"][len(a["seeds"])]
+    assert np.array_equal(m["images"][first_long], b["images"][0])
+    assert m["target_names"].shape[1] == 2 and m["target_names"][0, 1] == ""
+    assert list(m["instructions"][-2:]) == list(b["instructions"])
+    ds = data.SequenceDataset(m, *data.build_tokenizers(m), mode="stage1")
+    assert len(ds) == len(m["images"])

@@ -27,8 +27,8 @@ def synthetic_batch(B=2, n_think=3, seed=0):
     return {
         "tokens": tokens, "types": ty,
         "cot_mask": ty == TEXT, "act_mask": ty == ACT,
-        "image": torch.randint(0, 256, (B, 16, 16, 3), generator=g).to(torch.uint8),
-        "image_next": torch.randint(0, 256, (B, 16, 16, 3), generator=g).to(torch.uint8),
+        "image": torch.randint(0, 256, (B, 32, 32, 3), generator=g).to(torch.uint8),
+        "image_next": torch.randint(0, 256, (B, 32, 32, 3), generator=g).to(torch.uint8),
         "state": torch.rand(B, 4, generator=g),
     }
 
@@ -78,7 +78,7 @@ def test_image_block_is_bidirectional_and_actions_are_invisible_to_earlier_token
         b["tokens"][b["types"] == ACT] = 7                                 # replace every action token
         h1, _ = model(b)
         img = {k: v.clone() for k, v in batch.items()}
-        img["image"][0, 12:, 12:] = 255 - img["image"][0, 12:, 12:]        # change the last image cell only
+        img["image"][0, 24:, 24:] = 255 - img["image"][0, 24:, 24:]        # change the last image cell only
         h2, _ = model(img)
     first_act = int((types[0] == ACT).nonzero()[0])
     assert torch.allclose(h0[0, :first_act], h1[0, :first_act], atol=1e-6)
@@ -194,7 +194,7 @@ def test_kv_cached_generation_matches_the_training_forward():
     rest = [think, eot] + [nxt] * N_NEXT
     types = [TEXT] * 5 + [THINK] * 3 + [TEXT] + [IMG_NEXT] * N_NEXT
     batch = {"tokens": torch.tensor([prompt + [sot, think, think] + rest]), "types": torch.tensor([types]),
-             "image": torch.randint(0, 256, (1, 16, 16, 3), dtype=torch.uint8), "state": torch.rand(1, 4)}
+             "image": torch.randint(0, 256, (1, 32, 32, 3), dtype=torch.uint8), "state": torch.rand(1, 4)}
     with torch.no_grad():
         h_train, _ = model(batch)
         g = Generator(model, batch["image"], batch["state"], prompt + [sot])

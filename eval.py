@@ -1,0 +1,676 @@
+"""eval.py: closed-loop evaluation, latency, robustness, ablations, latent analysis, and the whole pipeline.
+
+Paper: section "Experiments" (success rates), "Analysis" (tables "Robustness under visual perturbations",
+"Ablation study of different forms of CoT supervision", "Effect of CoT supervision and inference-time reasoning",
+figure "Effect of EMA on latent text token distributions") and the latency claim (latent inference up to 90% faster
+than explicit CoT). Every number here is measured by a command of this file on evaluation seeds that training never
+saw (data.EVAL_SEED_START and up).
+
+    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~30 min)
+    python eval.py --pipeline --quick      # the same end to end in about 2 minutes (what the smoke test runs)
+    python eval.py --ckpt runs/stage3/ckpt.pt --suite single --episodes 100     # one success rate
+    python eval.py --latency               # ms per action chunk of every inference mode, same inputs
+"""
+import json
+import math
+import os
+import platform
+import sys
+import time
+import zlib
+import struct
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+import torch
+
+import data
+import sim
+from model import (IMG_NEXT, THINK, TEXT, ActionExpert, DiTConfig, build_model, generate, load_checkpoint,
+                   load_tokenizers)
+from stage1_explicit import parse_config
+
+HOLDOUT = sim.HOLDOUT
+EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The policy: a checkpoint and an inference mode -> actions
+# ----------------------------------------------------------------------------------------------------------------
+class Policy:
+    """Wraps a checkpoint of any stage. Modes:
+      "explicit": decode the textual CoT, then act (a Stage I model; or a Stage III DiT trained on explicit CoT);
+      "latent":   three thinking latents, then act (Stage II with FAST tokens, Stage III with the DiT: LaRA);
+      "nocot":    the prompt alone, no thinking and no img_next tokens (the paper's "infer w/o CoT").
+    Acts with the first `exec_horizon` actions of each chunk, then queries again (receding horizon)."""
+
+    def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0):
+        ck = load_checkpoint(ck) if isinstance(ck, str) else ck
+        self.stage, self.dcfg = ck["stage"], ck["data_config"]
+        self.model = build_model(ck).to(device).eval()
+        self.tok, self.fast = load_tokenizers(ck)
+        self.state_stats = ck["state_stats"]
+        self.dit = None
+        if self.stage == "stage3":
+            self.dit = ActionExpert(DiTConfig(**ck["dit_config"])).to(device).eval()
+            self.dit.load_state_dict(ck["dit"])
+        trained = {"stage2": "latent", "stage3": {"stage3": "latent", "stage1": "explicit", "nocot": "nocot"}
+                   .get(ck.get("mode"), "latent")}.get(self.stage, "explicit" if self.dcfg["cot"] == "explicit"
+                                                      else "nocot")
+        self.trained_mode = trained
+        self.mode = trained if mode == "auto" else mode
+        # "nocot" at inference drops img_next too (paper); a model trained without CoT keeps its own format
+        self.img_next = self.dcfg["img_next"] and not (self.mode == "nocot" and trained != "nocot")
+        self.exec_horizon, self.device = exec_horizon or EXEC_HORIZON, device
+        self.gen = torch.Generator(device="cpu").manual_seed(seed)
+        self.queue, self.prompt = [], None
+
+    def reset(self, instruction):
+        self.prompt, self.queue = data.prompt_ids(self.tok, instruction), []
+
+    def chunk(self, obs):
+        """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
+        image = torch.as_tensor(obs["image"][None]).to(self.device)
+        state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
+        H = self.dcfg["horizon"]
+        torch.manual_seed(int(torch.randint(0, 2 ** 31, (1,), generator=self.gen)))   # the DiT's noise
+        out = generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
+                       dit=self.dit, action_shape=(H, 4))
+        if out["actions"] is not None:
+            a = out["actions"].cpu().numpy()
+        else:
+            with np.errstate(all="ignore"):
+                import warnings
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")   # a malformed FAST sequence is padded; counted by the caller
+                    a = self.fast.decode(out["fast"], H, 4)
+        return np.clip(self.fast.unnormalize(a), -1, 1), out["cot"]
+
+    def act(self, obs):
+        if not self.queue:
+            chunk, _ = self.chunk(obs)
+            self.queue = list(chunk[:self.exec_horizon])
+        return self.queue.pop(0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Perturbations (paper, "Robustness of latent representations"), scaled from the paper's image size to ours
+# ----------------------------------------------------------------------------------------------------------------
+PAPER_IMAGE = 224        # the VLM input size the paper's kernels refer to (Qwen3-VL at 224 x 224)
+
+
+def gaussian_kernel(size, sigma):
+    x = np.arange(size) - (size - 1) / 2
+    k = np.exp(-x ** 2 / (2 * sigma ** 2))
+    return k / k.sum()
+
+
+def gaussian_blur(img, size, sigma):
+    """Separable Gaussian blur of a uint8 (H, W, 3) image, reflect padding, like cv2.GaussianBlur."""
+    k, r = gaussian_kernel(size, sigma), size // 2
+    x = np.pad(img.astype(np.float64), ((r, r), (r, r), (0, 0)), mode="reflect")
+    x = sum(k[i] * x[:, i:i + img.shape[1]] for i in range(size))
+    x = sum(k[i] * x[i:i + img.shape[0]] for i in range(size))
+    return np.clip(np.round(x), 0, 255).astype(np.uint8)
+
+
+def gaussian_noise(img, std, rng):
+    return np.clip(img + rng.normal(0, std, img.shape), 0, 255).astype(np.uint8)
+
+
+def scaled_blur(size, sigma, image_size):
+    """The paper's kernel at PAPER_IMAGE pixels scaled to image_size: sigma * s and the nearest odd size >= 3."""
+    s = image_size / PAPER_IMAGE
+    k = int(round(size * s))
+    return max(3, k + (k % 2 == 0)), sigma * s
+
+
+def perturbations(image_size):
+    """name -> function(img, rng): the table's four columns plus the clean run."""
+    (kh, sh), (kl, sl) = scaled_blur(15, 5.0, image_size), scaled_blur(9, 3.0, image_size)
+    return {
+        "clean": lambda img, rng: img,
+        f"blur-H ({kh}x{kh}, sigma {sh:.2f})": lambda img, rng: gaussian_blur(img, kh, sh),
+        f"blur-L ({kl}x{kl}, sigma {sl:.2f})": lambda img, rng: gaussian_blur(img, kl, sl),
+        "noise-H (std 50)": lambda img, rng: gaussian_noise(img, 50.0, rng),
+        "noise-L (std 30)": lambda img, rng: gaussian_noise(img, 30.0, rng),
+    }
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Closed-loop success
+# ----------------------------------------------------------------------------------------------------------------
+def wilson(k, n, z=1.96):
+    """95% Wilson score interval of a success rate k / n."""
+    if n == 0:
+        return 0.0, 0.0
+    p, d = k / n, 1 + z ** 2 / n
+    c, h = (p + z ** 2 / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z ** 2 / (4 * n ** 2)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def family(task):
+    """A task family: the first target's shape and the container's kind, e.g. 'cube -> bowl'."""
+    return f"{task.names[task.targets[0]].split()[1]} -> {task.names[task.container].split()[1]}"
+
+
+def rollout(policy, env, seed, perturb=None, frames_every=0):
+    """One episode; returns (success, steps, frames, task)."""
+    obs, info = env.reset(seed=seed)
+    policy.reset(info["instruction"])
+    rng, frames = np.random.default_rng(seed), []
+    for t in range(env.max_steps):
+        if perturb is not None:
+            obs = {**obs, "image": perturb(obs["image"], rng)}
+        if frames_every and t % frames_every == 0:
+            frames.append(obs["image"])
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        if terminated or truncated:
+            break
+    return info["success"], t + 1, frames, info["task"]
+
+
+def success_rate(policy, suite="single", episodes=100, split="train", perturb=None, seed_start=None,
+                 holdout=HOLDOUT, log_every=0, max_steps=None):
+    """Success over `episodes` evaluation seeds; {'rate', 'ci', 'n', 'families': {family: (k, n)}}."""
+    seed_start = data.EVAL_SEED_START if seed_start is None else seed_start
+    assert seed_start >= data.EVAL_SEED_START, "evaluation seeds must not overlap the training seeds"
+    env = sim.PickPlaceEnv(suite=suite, holdout=holdout, split=split, max_steps=max_steps)
+    wins, fams, t0 = 0, {}, time.time()
+    for i in range(episodes):
+        ok, _, _, task = rollout(policy, env, seed_start + i, perturb)
+        wins += ok
+        k, n = fams.get(family(task), (0, 0))
+        fams[family(task)] = (k + ok, n + 1)
+        if log_every and (i + 1) % log_every == 0:
+            print(f"  {suite}/{split}: {i + 1}/{episodes} episodes, {wins} successes, "
+                  f"{(time.time() - t0) / (i + 1):.2f} s/episode", flush=True)
+    env.close()
+    return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Latency: ms per action chunk, every mode on the same observations
+# ----------------------------------------------------------------------------------------------------------------
+def latency(policies, n_calls=50, seed=0, threads=None):
+    """policies: name -> Policy. Each is called on the same n_calls observations (from the env, eval seeds).
+    Returns name -> {'median_ms', 'p90_ms', 'n'}."""
+    env = sim.PickPlaceEnv(suite="single")
+    obs_list = []
+    for i in range(n_calls):
+        obs, info = env.reset(seed=data.EVAL_SEED_START + seed + i)
+        obs_list.append((obs, info["instruction"]))
+    env.close()
+    out = {}
+    for name, pol in policies.items():
+        pol.reset(obs_list[0][1])
+        pol.chunk(obs_list[0][0])                     # warm-up, not timed
+        times = []
+        for obs, instr in obs_list:
+            pol.reset(instr)
+            t0 = time.perf_counter()
+            pol.chunk(obs)
+            times.append(1000 * (time.perf_counter() - t0))
+        out[name] = {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
+                     "n": len(times), "threads": threads or torch.get_num_threads()}
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Latent analysis: effective rank of img_next latents; PCA of the thinking latents by role
+# ----------------------------------------------------------------------------------------------------------------
+def effective_rank(M, eps=1e-12):
+    """Roy & Vetterli (2007): exp of the entropy of the normalised singular values of M (N, d)."""
+    s = np.linalg.svd(np.asarray(M, np.float64), compute_uv=False)
+    p = s / max(s.sum(), eps)
+    p = p[p > eps]
+    return float(np.exp(-(p * np.log(p)).sum()))
+
+
+@torch.no_grad()
+def collect_latents(ck, dataset_path, n=256, seed=0):
+    """Hidden states of a Stage II/III model on n training samples: img_next latents (n * 16, d), the three
+    thinking latents (n, 3, d) and the instruction tokens' states (m, d)."""
+    ck = load_checkpoint(ck) if isinstance(ck, str) else ck
+    model = build_model(ck).eval()
+    tok, fast = load_tokenizers(ck)
+    dcfg = ck["data_config"]
+    mode = "stage3" if ck["stage"] in ("stage2", "stage3") and dcfg["cot"] == "explicit" else "stage1"
+    ds = data.SequenceDataset(data.load_dataset(dataset_path), tok, fast, mode=mode, img_next=dcfg["img_next"],
+                              actions=False, horizon=dcfg["horizon"], future=dcfg["future"])
+    idx = np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False)
+    batch = ds.batch(idx)
+    h, types = model(batch)
+    out = {"img_next": h[types == IMG_NEXT].numpy()}
+    if (types == THINK).any():
+        out["thinking"] = torch.stack(model.latents, 1).numpy()           # (n, 3, d): subtask, bbox, reasoning
+    n_pre = model.cfg.n_vis + 1
+    text = (types[:, n_pre:] == TEXT) & ~batch["cot_mask"]
+    out["instruction"] = h[:, n_pre:][text].numpy()
+    return out
+
+
+def pca_2d(X):
+    X = X - X.mean(0)
+    _, _, vt = np.linalg.svd(X, full_matrices=False)
+    return X @ vt[:2].T
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# PNG output without extra packages
+# ----------------------------------------------------------------------------------------------------------------
+def write_png(path, img):
+    """uint8 (H, W, 3) -> PNG file (zlib, one filter byte per row)."""
+    img = np.ascontiguousarray(img, np.uint8)
+    h, w, _ = img.shape
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
+
+    def chunk(tag, payload):
+        return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload))
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+
+
+def frame_strip(rows, scale=2, gap=2):
+    """rows: list of lists of (H, W, 3) frames -> one image, a row per rollout."""
+    H, W = rows[0][0].shape[:2]
+    n = max(len(r) for r in rows)
+    out = np.full((len(rows) * (H * scale + gap), n * (W * scale + gap), 3), 255, np.uint8)
+    for i, r in enumerate(rows):
+        for j, f in enumerate(r):
+            y, x = i * (H * scale + gap), j * (W * scale + gap)
+            out[y:y + H * scale, x:x + W * scale] = f.repeat(scale, 0).repeat(scale, 1)
+    return out
+
+
+ROLE_RGB = {"subtask": (220, 50, 40), "bbox": (40, 140, 40), "reasoning": (40, 80, 220), "instruction": (170, 170, 170)}
+
+
+def scatter_png(path, groups, size=320, radius=2):
+    """groups: name -> (N, 2) points, drawn in ROLE_RGB colours (grey first, so the roles lie on top)."""
+    pts = np.concatenate(list(groups.values()))
+    lo, hi = pts.min(0), pts.max(0)
+    img = np.full((size, size, 3), 255, np.uint8)
+    for name in sorted(groups, key=lambda g: g != "instruction"):
+        uv = (groups[name] - lo) / np.maximum(hi - lo, 1e-9) * (size - 2 * radius - 8) + radius + 4
+        for u, v in uv.astype(int):
+            img[size - v - radius:size - v + radius + 1, u - radius:u + radius + 1] = ROLE_RGB[name]
+    write_png(path, img)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Tables
+# ----------------------------------------------------------------------------------------------------------------
+def pct(r):
+    return f"{100 * r['rate']:.1f} [{100 * r['ci'][0]:.0f}, {100 * r['ci'][1]:.0f}] (n={r['n']})"
+
+
+def md_table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+def machine_line():
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
+               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} with {torch.get_num_threads()} threads, "
+            f"python {platform.python_version()}, {time.strftime('%Y-%m-%d')}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The whole pipeline: data, stage 1, 2, 3, then every evaluation, into results/summary.md
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class Budget:
+    single_episodes: int = 200      # demonstrations (data.py)
+    long_episodes: int = 60
+    s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
+    s2: int = 500                   # Stage II steps per sub-stage
+    s3: int = 2000                  # Stage III steps
+    eval_single: int = 100          # evaluation episodes
+    eval_long: int = 100
+    eval_holdout: int = 30
+    eval_modes: int = 20            # episodes for the other modes (explicit CoT, Stage II FAST, no CoT)
+    abl_s1: int = 500               # ablation variants: reduced budget
+    abl_s2: int = 80
+    abl_s3: int = 300
+    abl_eval: int = 30
+    robust_eval: int = 20
+    latency_calls: int = 50
+    max_steps: int = 0              # episode step limit (0: the suite's own, sim.MAX_STEPS)
+    quick: bool = False
+
+
+QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, s2=3, s3=8, eval_single=2, eval_long=1,
+                      eval_holdout=1, eval_modes=1, abl_s1=4, abl_s2=2, abl_s3=4, abl_eval=1, robust_eval=1,
+                      latency_calls=3, max_steps=16, quick=True)
+
+
+class Timer:
+    def __init__(self):
+        self.times, self.t0 = {}, time.time()
+
+    def run(self, name, fn, *a, **kw):
+        print(f"\n=== {name} ===", flush=True)
+        t0 = time.time()
+        out = fn(*a, **kw)
+        self.times[name] = time.time() - t0
+        print(f"=== {name}: {self.times[name]:.0f} s (total {time.time() - self.t0:.0f} s) ===", flush=True)
+        return out
+
+
+def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, s1dir=None,
+               train_s1=True):
+    """Stage I (into s1dir, default runs/stage1; train_s1=False reuses the one there), optionally Stage II, then
+    Stage III (flags3=None skips it). Returns {stage: seconds}."""
+    import stage1_explicit
+    import stage2_curriculum
+    import stage3_flow
+    train = f"{root}/data/single.npz,{root}/data/long.npz"
+    common = ["--quick"] * B.quick + ["--data", train] + ([] if batch is None else ["--batch-size", str(batch)])
+    s1dir, out = s1dir or f"{runs}/stage1", {}
+    t0 = time.time()
+    if train_s1:
+        stage1_explicit.main([*common, "--out", s1dir, "--steps", str(s1), *flags1])
+    out["stage1"] = time.time() - t0
+    init, init_stage = f"{s1dir}/ckpt.pt", "stage1"
+    if flags2 is not None:
+        t0 = time.time()
+        stage2_curriculum.main([*common, "--init", init, "--out", f"{runs}/stage2", "--steps-per-substage", str(s2),
+                                *flags2])
+        out["stage2"] = time.time() - t0
+        init, init_stage = f"{runs}/stage2/ckpt.pt", "stage2"
+    if flags3 is not None:
+        t0 = time.time()
+        stage3_flow.main([*common, "--init", init, "--init-stage", init_stage, "--out", f"{runs}/stage3",
+                          "--steps", str(s3), *flags3])
+        out["stage3"] = time.time() - t0
+    return out
+
+
+ABLATIONS = {   # name: (Stage I flags, Stage II flags or None to skip the curriculum, the paper's table row)
+    "no CoT": (["--cot", "none", "--no-img-next"], None, ("x", "x", "x")),
+    "text CoT (explicit)": (["--no-img-next"], None, ("v", "x", "x")),
+    "latent text CoT": (["--no-img-next"], [], ("x", "v", "x")),
+    "latent visual CoT": (["--cot", "none"], None, ("x", "x", "v")),
+    "latent text + visual CoT (LaRA)": ([], [], ("x", "v", "v")),
+}
+LARA_ABL = "latent text + visual CoT (LaRA)"
+
+
+def slug(name):
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+def run_ablations(root, B, timer, seed_start):
+    """Every variant of the paper's CoT ablation on a reduced budget (Stage I variants with the same flags share one
+    checkpoint), each evaluated on `single`; plus the LaRA variant evaluated without CoT, and a no-EMA Stage I for
+    the effective-rank analysis. Returns {name: {"dir", "result", "mode"}}."""
+    base, out, trained = f"{root}/runs/ablations", {}, set()
+    for name, (f1, f2, _) in ABLATIONS.items():
+        runs, s1dir = f"{base}/{slug(name)}", f"{base}/stage1_{slug(' '.join(f1)) or 'full'}"
+        timer.run(f"ablation: train {name}", train_main, root, B, runs, flags1=f1, flags2=f2, s1=B.abl_s1,
+                  s2=B.abl_s2, s3=B.abl_s3, batch=16, s1dir=s1dir, train_s1=s1dir not in trained)
+        trained.add(s1dir)
+        pol = Policy(f"{runs}/stage3/ckpt.pt")
+        r = timer.run(f"ablation: eval {name}", success_rate, pol, "single", B.abl_eval, seed_start=seed_start, max_steps=B.max_steps or None)
+        out[name] = {"dir": runs, "result": r, "mode": pol.mode}
+    pol = Policy(f"{out[LARA_ABL]['dir']}/stage3/ckpt.pt", mode="nocot")
+    r = timer.run("ablation: eval LaRA without CoT at inference", success_rate, pol, "single", B.abl_eval,
+                  seed_start=seed_start, max_steps=B.max_steps or None)
+    out["LaRA, infer w/o CoT"] = {"dir": out[LARA_ABL]["dir"], "result": r, "mode": "nocot"}
+    timer.run("ablation: train no-EMA Stage I", train_main, root, B, f"{base}/no_ema", flags1=["--no-ema"],
+              flags3=None, s1=B.abl_s1, batch=16)
+    return out
+
+
+def main_policies(runs):
+    """The main run's policies, one per inference mode, for the modes table and the latency benchmark."""
+    return {"LaRA: latent thinking + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt"),
+            "latent thinking + FAST tokens (Stage II)": Policy(f"{runs}/stage2/ckpt.pt"),
+            "explicit CoT text + FAST tokens (Stage I)": Policy(f"{runs}/stage1/ckpt.pt"),
+            "no CoT at inference + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt", mode="nocot")}
+
+
+def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps=None):
+    rows, captions = [], []
+    for seed, suite in zip(seeds, suites):
+        env = sim.PickPlaceEnv(suite=suite, max_steps=max_steps)
+        ok, steps, frames, task = rollout(policy, env, seed, frames_every=every)
+        env.close()
+        rows.append(frames[:max_frames])
+        captions.append(f"{suite}, seed {seed}: \"{task.instruction}\" -> {'success' if ok else 'failure'} "
+                        f"in {steps} steps")
+    write_png(path, frame_strip(rows))
+    return captions
+
+
+def latent_figure(ck_path, dataset, path, n=200):
+    lat = collect_latents(ck_path, dataset, n)
+    groups = {"instruction": lat["instruction"][:: max(1, len(lat["instruction"]) // (3 * n))]}
+    for j, role in enumerate(("subtask", "bbox", "reasoning")):
+        groups[role] = lat["thinking"][:, j]
+    names = list(groups)
+    xy = pca_2d(np.concatenate([groups[g] for g in names]))
+    sizes = np.cumsum([0] + [len(groups[g]) for g in names])
+    scatter_png(path, {g: xy[a:b] for g, a, b in zip(names, sizes[:-1], sizes[1:])})
+    # how separated are the roles? nearest-centroid accuracy of the 3 roles in the full space
+    X = np.concatenate([groups[r] for r in ("subtask", "bbox", "reasoning")])
+    y = np.repeat(np.arange(3), len(groups["subtask"]))
+    cent = np.stack([X[y == i].mean(0) for i in range(3)])
+    acc = float((np.argmin(((X[:, None] - cent[None]) ** 2).sum(-1), 1) == y).mean())
+    return acc
+
+
+def pipeline(args):
+    """Data, the three stages, and every evaluation; writes results/summary.md (and the figures beside it)."""
+    B = QUICK_BUDGET if args.quick else Budget()
+    root, timer = args.root, Timer()
+    res_dir, runs = f"{root}/results", f"{root}/runs"
+    os.makedirs(res_dir, exist_ok=True)
+    torch.set_num_threads(args.threads)
+    seed0 = data.EVAL_SEED_START + args.seed
+    for suite, n in (("single", B.single_episodes), ("long", B.long_episodes)):
+        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n),
+                                                     "--out", f"{root}/data/{suite}.npz"])
+    stage_times = timer.run("train: stages I, II, III", train_main, root, B, runs, flags2=[], s1=B.s1, s2=B.s2,
+                            s3=B.s3)
+    pols = main_policies(runs)
+    lara = pols["LaRA: latent thinking + DiT (Stage III)"]
+    S = {"single": timer.run("eval: LaRA on single", success_rate, lara, "single", B.eval_single, seed_start=seed0,
+                             log_every=25, max_steps=B.max_steps or None),
+         "long": timer.run("eval: LaRA on long", success_rate, lara, "long", B.eval_long, seed_start=seed0,
+                           log_every=25, max_steps=B.max_steps or None),
+         "holdout": timer.run("eval: LaRA on held-out combinations", success_rate, lara, "single", B.eval_holdout,
+                              split="holdout", seed_start=seed0, max_steps=B.max_steps or None)}
+    modes = {name: (S["single"] if p is lara else timer.run(f"eval: {name}", success_rate, p, "single",
+                                                             B.eval_modes, seed_start=seed0,
+                                                             max_steps=B.max_steps or None))
+             for name, p in pols.items()}
+    lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
+    abl = run_ablations(root, B, timer, seed0)
+    robust_pols = {"LaRA (main run)": lara, "LaRA (ablation budget)": Policy(f"{abl[LARA_ABL]['dir']}/stage3/ckpt.pt"),
+                   "no CoT (ablation budget)": Policy(f"{abl['no CoT']['dir']}/stage3/ckpt.pt")}
+    robust = {}
+    for pname, p in robust_pols.items():
+        for qname, fn in perturbations(64).items():
+            if qname == "clean" and pname != "no CoT (ablation budget)":
+                robust[pname, qname] = S["single"] if p is lara else abl[LARA_ABL]["result"]
+                continue
+            robust[pname, qname] = timer.run(f"robustness: {pname}, {qname}", success_rate, p, "single",
+                                             B.robust_eval, perturb=fn, seed_start=seed0,
+                                             max_steps=B.max_steps or None)
+    train_path = f"{root}/data/single.npz,{root}/data/long.npz"
+    erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
+             for name, ck in (("with EMA (tau_v = 0.99)", f"{root}/runs/ablations/stage1_full/ckpt.pt"),
+                              ("without EMA (tau_v = 0)", f"{root}/runs/ablations/no_ema/stage1/ckpt.pt"))}
+    role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
+                         f"{res_dir}/latents_pca.png", 8 if B.quick else 200)
+    captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
+                         [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"], max_steps=B.max_steps or None)
+    summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions)
+    with open(f"{res_dir}/summary.md", "w") as f:
+        f.write(summary)
+    with open(f"{res_dir}/summary.json", "w") as f:
+        json.dump({"success": S, "latency": lat, "times": timer.times}, f, indent=1, default=str)
+    print(f"\nwrote {res_dir}/summary.md in {time.time() - timer.t0:.0f} s")
+    if args.update_readme:
+        update_readme("README.md", summary)
+    return S
+
+
+TARGETS = {"single": 0.9, "long": 0.7}   # the issue's targets for the LaRA policy
+
+
+def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions):
+    cmd = "python eval.py --pipeline" + (" --quick" if B.quick else "")
+    out = [f"# LaRA-VLA-small: results", "",
+           f"Written by `{cmd}` on {machine_line()}; total {timer.times and sum(timer.times.values()) / 60:.1f} min."
+           f" Evaluation seeds from {data.EVAL_SEED_START + args.seed} (training seeds are below "
+           f"{data.EVAL_SEED_START}); policies act with the first {EXEC_HORIZON} actions of each chunk of "
+           f"{data.HORIZON}. Budget: {asdict(B)}.", ""]
+    rows = []
+    for st in ("stage1", "stage2", "stage3"):
+        ck = load_checkpoint(f"{runs}/{st}/ckpt.pt", st)
+        m = ck["metrics"]
+        losses = ", ".join(f"{k} {v:.3f}" for k, v in m.items() if k.startswith("L_"))
+        rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", f"{stage_times[st]:.0f} s",
+                     losses))
+    out += ["## Training (main run, default configs)", "", md_table(["stage", "steps", "wall time", "final losses "
+            "(mean of the last log interval)"], rows), ""]
+    where, rows = {"single": "single", "long": "long", "holdout": "single, held-out combinations"}, []
+    for name, r in S.items():
+        t = TARGETS.get(name)
+        rows.append((where[name], pct(r), f"{100 * t:.0f}%" if t else "-",
+                     ("met" if r["rate"] >= t else "not met") if t else "-"))
+    out += ["## Closed-loop success of the LaRA policy (Stage III: latent thinking + DiT)", "",
+            md_table(["suite", "success % [95% CI] (n)", "target", ""], rows), ""]
+    fam = sorted(set(f for r in S.values() for f in r["families"]))
+    out += ["Per task family (first target's shape -> container kind), successes / episodes:", "",
+            md_table(["family"] + list(S), [(f, *(f"{S[k]['families'].get(f, (0, 0))[0]}/"
+                                                 f"{S[k]['families'].get(f, (0, 0))[1]}" for k in S)) for f in fam]), ""]
+    explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
+    out += ["## Inference modes and latency (same checkpoints, same observations, `single`)", "",
+            md_table(["mode", "success % [95% CI] (n)", "median ms / chunk", "p90 ms", "vs explicit CoT"],
+                     [(name, pct(modes[name]), f"{lat[name]['median_ms']:.1f}", f"{lat[name]['p90_ms']:.1f}",
+                       f"{explicit / lat[name]['median_ms']:.1f}x faster" if lat[name]["median_ms"] < explicit
+                       else "-") for name in modes]), "",
+            f"Latency: {B.latency_calls} calls per mode after one warm-up, batch 1, torch threads: {args.threads}, "
+            "KV cache in every mode. Target: latent inference at least 10x faster than explicit CoT: "
+            f"{'met' if explicit / lat['LaRA: latent thinking + DiT (Stage III)']['median_ms'] >= 10 else 'not met'}"
+            f" ({100 * (1 - lat['LaRA: latent thinking + DiT (Stage III)']['median_ms'] / explicit):.0f}% less time;"
+            " the paper: up to 90%).", ""]
+    qs = list(perturbations(64))
+    out += ["## Robustness under visual perturbations (`single`)", "",
+            f"Kernels scaled from the paper's {PAPER_IMAGE} px to our 64 px (sigma x 64/{PAPER_IMAGE}, nearest odd "
+            "size); noise std on 0-255 as in the paper.", "",
+            md_table(["method"] + qs, [(p, *(pct(robust[p, q]) for q in qs)) for p in
+                                       dict.fromkeys(k[0] for k in robust)]), ""]
+    out += ["## Ablation: forms of CoT supervision (reduced budget, `single`)", "",
+            f"Each variant: Stage I {B.abl_s1} steps, Stage II 3 x {B.abl_s2} (latent variants only), Stage III "
+            f"{B.abl_s3}, batch 16; all act through the DiT.", "",
+            md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "success % [95% CI] (n)",
+                      "inference"], [(*ABLATIONS[n][2], n, pct(abl[n]["result"]), abl[n]["mode"])
+                                     for n in ABLATIONS]), ""]
+    out += ["## CoT supervision vs inference-time reasoning (reduced budget, `single`)", "",
+            md_table(["setting", "success % [95% CI] (n)"],
+                     [("train w/o CoT, infer w/o CoT", pct(abl["no CoT"]["result"])),
+                      ("train w/ CoT, infer w/o CoT", pct(abl["LaRA, infer w/o CoT"]["result"])),
+                      ("train w/ CoT, infer w/ CoT", pct(abl[LARA_ABL]["result"]))]), ""]
+    out += ["## Latent analysis", "",
+            md_table(["img_next latents (Stage I, reduced budget)", "effective rank"],
+                     [(k, f"{v:.1f}") for k, v in erank.items()]), "",
+            "![thinking latents](latents_pca.png)", "",
+            "PCA of the three thinking latents of the main Stage III model on training samples: subtask (red), bbox "
+            f"(green), reasoning (blue), instruction tokens' states (grey). Nearest-centroid accuracy of the role in "
+            f"the full space: {100 * role_acc:.1f}%.", "",
+            "## Rollouts", "", "![rollouts](rollouts.png)", "",
+            "Rows, top to bottom (every 6th frame):", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
+    out += ["", "## Wall time of each step of this run", "",
+            md_table(["step", "seconds"], [(k, f"{v:.0f}") for k, v in timer.times.items()]), ""]
+    return "\n".join(out)
+
+
+README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def update_readme(path, summary):
+    """Put the summary's tables between the README's results markers (figures point into results/)."""
+    if not os.path.exists(path):
+        return
+    text = open(path).read()
+    if README_START not in text or README_END not in text:
+        print(f"{path} has no {README_START} ... {README_END} markers: not updated")
+        return
+    body = summary.split("\n", 1)[1].replace("](latents_pca.png)", "](results/latents_pca.png)") \
+        .replace("](rollouts.png)", "](results/rollouts.png)").replace("\n## ", "\n### ")
+    a, b = text.index(README_START) + len(README_START), text.index(README_END)
+    with open(path, "w") as f:
+        f.write(text[:a] + "\n" + body.strip() + "\n" + text[b:])
+    print(f"updated the results section of {path}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The command line
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class Args:
+    pipeline: bool = False
+    """run everything: data, Stages I-III, every evaluation, results/summary.md, the README's results section"""
+    quick: bool = False
+    """with --pipeline: tiny budgets end to end (about 2 minutes); never touches the README"""
+    root: str = "."
+    """folder that holds data/, runs/ and results/"""
+    update_readme: bool = True
+    """with --pipeline (not --quick): copy the summary into README.md between the results markers"""
+    ckpt: str = "runs/stage3/ckpt.pt"
+    """checkpoint to evaluate (any stage)"""
+    mode: str = "auto"
+    """inference mode: auto (what the checkpoint was trained for), latent, explicit or nocot"""
+    suite: str = "single"
+    """task suite: single or long"""
+    split: str = "train"
+    """train: the combinations seen in training; holdout: the held-out ones (sim.HOLDOUT)"""
+    episodes: int = 100
+    """evaluation episodes (seeds from data.EVAL_SEED_START + seed)"""
+    perturb: str = "clean"
+    """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
+    latency: bool = False
+    """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
+    latency_calls: int = 50
+    """calls per mode for --latency"""
+    seed: int = 0
+    """offset of the evaluation seeds"""
+    threads: int = 2
+    """torch CPU threads"""
+
+
+def main(argv=None):
+    args = parse_config(Args, argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    if args.pipeline:
+        if args.quick:
+            args = replace(args, update_readme=False)
+        return pipeline(args)
+    if args.latency:
+        lat = latency(main_policies(f"{args.root}/runs"), args.latency_calls, threads=args.threads)
+        for name, r in lat.items():
+            print(f"{name}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms over {r['n']} calls")
+        return lat
+    perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
+    if args.perturb not in perturb:
+        raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")
+    policy = Policy(args.ckpt, mode=args.mode)
+    r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
+                     seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
+    print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")
+    for f, (k, n) in sorted(r["families"].items()):
+        print(f"  {f}: {k}/{n}")
+    return r
+
+
+if __name__ == "__main__":
+    main()

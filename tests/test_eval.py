@@ -1,0 +1,73 @@
+"""eval.py's measuring instruments: perturbations, effective rank, intervals, PNG output."""
+import struct
+import zlib
+
+import numpy as np
+
+import eval as ev
+
+
+def test_gaussian_kernel_is_normalised_with_the_stated_sigma():
+    k = ev.gaussian_kernel(15, 5.0)
+    assert np.isclose(k.sum(), 1.0) and np.argmax(k) == 7
+    assert np.isclose(k[7] / k[12], np.exp(25 / 50))          # exp(-x^2 / (2 sigma^2)) at x = 5
+    wide, xw = ev.gaussian_kernel(41, 3.0), np.arange(41) - 20
+    assert np.isclose((wide * xw ** 2).sum(), 9.0, rtol=1e-3)   # variance sigma^2 when untruncated
+
+
+def test_blur_spreads_an_impulse_into_the_kernel_and_keeps_flat_images():
+    img = np.zeros((21, 21, 3), np.uint8)
+    img[10, 10] = 255
+    out = ev.gaussian_blur(img, 5, 1.0).astype(float)
+    k = ev.gaussian_kernel(5, 1.0)
+    assert np.allclose(out[8:13, 8:13, 0], np.round(255 * np.outer(k, k)), atol=1)
+    assert out[:8].sum() == 0                                  # nothing beyond the kernel's radius
+    flat = np.full((16, 16, 3), 77, np.uint8)
+    assert np.array_equal(ev.gaussian_blur(flat, 9, 3.0), flat)
+
+
+def test_noise_has_the_stated_std_and_stays_in_range():
+    img = np.full((64, 64, 3), 128, np.uint8)
+    out = ev.gaussian_noise(img, 30.0, np.random.default_rng(0)).astype(float)
+    assert abs(out.std() - 30.0) < 1.5 and abs(out.mean() - 128) < 1.5
+    assert ev.gaussian_noise(np.zeros((8, 8, 3), np.uint8), 50.0, np.random.default_rng(0)).min() == 0
+
+
+def test_paper_kernels_scale_to_our_image_size():
+    assert ev.scaled_blur(15, 5.0, 224) == (15, 5.0)                 # unchanged at the paper's size
+    k, s = ev.scaled_blur(15, 5.0, 64)
+    assert k % 2 == 1 and k == 5 and np.isclose(s, 5.0 * 64 / 224)
+    assert ev.scaled_blur(9, 3.0, 64)[0] == 3
+    names = list(ev.perturbations(64))
+    assert names[0] == "clean" and len(names) == 5
+
+
+def test_effective_rank_of_known_matrices():
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(50, 50)))
+    for r in (1, 3, 10):
+        M = Q[:, :r] @ np.eye(r) @ Q[:r]                       # r equal singular values
+        assert np.isclose(ev.effective_rank(M), r, atol=1e-6)
+    M = Q[:, :2] @ np.diag([1.0, 1e-9]) @ Q[:2]              # one dominant direction
+    assert ev.effective_rank(M) < 1.01
+
+
+def test_wilson_interval_contains_the_rate_and_shrinks_with_n():
+    lo, hi = ev.wilson(45, 50)
+    assert lo < 0.9 < hi and 0 <= lo and hi <= 1
+    lo2, hi2 = ev.wilson(450, 500)
+    assert hi2 - lo2 < hi - lo
+    assert ev.wilson(0, 10)[0] == 0.0 and ev.wilson(10, 10)[1] == 1.0
+
+
+def test_png_writer_round_trips(tmp_path):
+    img = np.random.default_rng(0).integers(0, 256, (7, 5, 3)).astype(np.uint8)
+    path = tmp_path / "x.png"
+    ev.write_png(str(path), img)
+    raw = path.read_bytes()
+    assert raw[:8] == b"\x89PNG\r\n\x1a\n"
+    w, h = struct.unpack(">II", raw[16:24])
+    assert (w, h) == (5, 7)
+    idat = raw[raw.index(b"IDAT") + 4:raw.index(b"IEND") - 8]
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(7, 1 + 5 * 3)
+    assert np.array_equal(rows[:, 1:].reshape(7, 5, 3), img)
