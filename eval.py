@@ -11,12 +11,13 @@ saw (data.EVAL_SEED_START and up).
     python eval.py --ckpt runs/stage3/ckpt.pt --suite single --episodes 100     # one success rate
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs
 """
+import functools
 import json
 import math
 import os
 import platform
-import sys
 import time
+import warnings
 import zlib
 import struct
 from dataclasses import asdict, dataclass, replace
@@ -37,6 +38,15 @@ EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 befor
 # ----------------------------------------------------------------------------------------------------------------
 # The policy: a checkpoint and an inference mode -> actions
 # ----------------------------------------------------------------------------------------------------------------
+def trained_mode(ck):
+    """The inference mode a checkpoint was trained for (Stage III ablation variants keep their sequence format)."""
+    if ck["stage"] == "stage2":
+        return "latent"
+    if ck["stage"] == "stage3":
+        return {"stage3": "latent", "stage1": "explicit", "nocot": "nocot"}[ck["mode"]]
+    return "explicit" if ck["data_config"]["cot"] == "explicit" else "nocot"
+
+
 class Policy:
     """Wraps a checkpoint of any stage. Modes:
       "explicit": decode the textual CoT, then act (a Stage I model; or a Stage III DiT trained on explicit CoT);
@@ -54,11 +64,10 @@ class Policy:
         if self.stage == "stage3":
             self.dit = ActionExpert(DiTConfig(**ck["dit_config"])).to(device).eval()
             self.dit.load_state_dict(ck["dit"])
-        trained = {"stage2": "latent", "stage3": {"stage3": "latent", "stage1": "explicit", "nocot": "nocot"}
-                   .get(ck.get("mode"), "latent")}.get(self.stage, "explicit" if self.dcfg["cot"] == "explicit"
-                                                      else "nocot")
-        self.trained_mode = trained
+        trained = trained_mode(ck)
         self.mode = trained if mode == "auto" else mode
+        if self.mode not in ("explicit", "latent", "nocot"):
+            raise ValueError(f"mode {mode!r}: use auto, explicit, latent or nocot")
         # "nocot" at inference drops img_next too (paper); a model trained without CoT keeps its own format
         self.img_next = self.dcfg["img_next"] and not (self.mode == "nocot" and trained != "nocot")
         self.exec_horizon, self.device = exec_horizon or EXEC_HORIZON, device
@@ -73,17 +82,14 @@ class Policy:
         image = torch.as_tensor(obs["image"][None]).to(self.device)
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
         H = self.dcfg["horizon"]
-        torch.manual_seed(int(torch.randint(0, 2 ** 31, (1,), generator=self.gen)))   # the DiT's noise
         out = generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
-                       dit=self.dit, action_shape=(H, 4))
+                       dit=self.dit, action_shape=(H, 4), generator=self.gen)
         if out["actions"] is not None:
             a = out["actions"].cpu().numpy()
         else:
-            with np.errstate(all="ignore"):
-                import warnings
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")   # a malformed FAST sequence is padded; counted by the caller
-                    a = self.fast.decode(out["fast"], H, 4)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")   # a malformed FAST sequence is truncated or padded, never fatal
+                a = self.fast.decode(out["fast"], H, 4)
         return np.clip(self.fast.unnormalize(a), -1, 1), out["cot"]
 
     def act(self, obs):
@@ -250,6 +256,22 @@ def collect_latents(ck, dataset_path, n=256, seed=0):
     return out
 
 
+@torch.no_grad()
+def image_reliance(ck_path, dataset_path, n=128, seed=0):
+    """Does the model look at the image? Its Stage I losses on n training samples with their own images and with
+    the images shuffled across the batch (instruction, state and CoT kept). Equal numbers mean the image is ignored."""
+    from model import vlm_losses
+    ck = load_checkpoint(ck_path)
+    model = build_model(ck).eval()
+    tok, fast = load_tokenizers(ck)
+    ds = data.SequenceDataset(data.load_dataset(dataset_path), tok, fast, mode="stage1", img_next=ck["data_config"]
+                              ["img_next"], horizon=ck["data_config"]["horizon"])
+    b = ds.batch(np.random.default_rng(seed).choice(len(ds), n, replace=False))
+    shuffled = {**b, "image": b["image"][torch.randperm(n, generator=torch.Generator().manual_seed(seed))]}
+    return {k: {"own": vlm_losses(model, b)[k].item(), "shuffled": vlm_losses(model, shuffled)[k].item()}
+            for k in ("L_cot", "L_act_dis")}
+
+
 def pca_2d(X):
     X = X - X.mean(0)
     _, _, vt = np.linalg.svd(X, full_matrices=False)
@@ -404,7 +426,7 @@ def slug(name):
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
-def run_ablations(root, B, timer, seed_start):
+def run_ablations(root, B, timer, evaluate):
     """Every variant of the paper's CoT ablation on a reduced budget (Stage I variants with the same flags share one
     checkpoint), each evaluated on `single`; plus the LaRA variant evaluated without CoT, and a no-EMA Stage I for
     the effective-rank analysis. Returns {name: {"dir", "result", "mode"}}."""
@@ -415,11 +437,10 @@ def run_ablations(root, B, timer, seed_start):
                   s2=B.abl_s2, s3=B.abl_s3, batch=16, s1dir=s1dir, train_s1=s1dir not in trained)
         trained.add(s1dir)
         pol = Policy(f"{runs}/stage3/ckpt.pt")
-        r = timer.run(f"ablation: eval {name}", success_rate, pol, "single", B.abl_eval, seed_start=seed_start, max_steps=B.max_steps or None)
+        r = timer.run(f"ablation: eval {name}", evaluate, pol, "single", B.abl_eval)
         out[name] = {"dir": runs, "result": r, "mode": pol.mode}
     pol = Policy(f"{out[LARA_ABL]['dir']}/stage3/ckpt.pt", mode="nocot")
-    r = timer.run("ablation: eval LaRA without CoT at inference", success_rate, pol, "single", B.abl_eval,
-                  seed_start=seed_start, max_steps=B.max_steps or None)
+    r = timer.run("ablation: eval LaRA without CoT at inference", evaluate, pol, "single", B.abl_eval)
     out["LaRA, infer w/o CoT"] = {"dir": out[LARA_ABL]["dir"], "result": r, "mode": "nocot"}
     timer.run("ablation: train no-EMA Stage I", train_main, root, B, f"{base}/no_ema", flags1=["--no-ema"],
               flags3=None, s1=B.abl_s1, batch=16)
@@ -473,25 +494,23 @@ def pipeline(args):
     torch.set_num_threads(args.threads)
     seed0 = data.EVAL_SEED_START + args.seed
     for suite, n in (("single", B.single_episodes), ("long", B.long_episodes)):
-        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n),
-                                                     "--out", f"{root}/data/{suite}.npz"])
+        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n), "--out",
+                                                 f"{root}/data/{suite}.npz"])
     stage_times = timer.run("train: stages I, II, III", train_main, root, B, runs, flags2=[], s1=B.s1, s2=B.s2,
                             s3=B.s3)
     pols = main_policies(runs)
     lara = pols["LaRA: latent thinking + DiT (Stage III)"]
-    S = {"single": timer.run("eval: LaRA on single", success_rate, lara, "single", B.eval_single, seed_start=seed0,
-                             log_every=25, max_steps=B.max_steps or None),
-         "long": timer.run("eval: LaRA on long", success_rate, lara, "long", B.eval_long, seed_start=seed0,
-                           log_every=25, max_steps=B.max_steps or None),
-         "holdout": timer.run("eval: LaRA on held-out combinations", success_rate, lara, "single", B.eval_holdout,
-                              split="holdout", seed_start=seed0, max_steps=B.max_steps or None)}
-    modes = {name: (S["single"] if p is lara else timer.run(f"eval: {name}", success_rate, p, "single",
-                                                             B.eval_modes, seed_start=seed0,
-                                                             max_steps=B.max_steps or None))
+    evaluate = functools.partial(success_rate, seed_start=seed0, max_steps=B.max_steps or None)
+    S = {"single": timer.run("eval: LaRA on single", evaluate, lara, "single", B.eval_single, log_every=25),
+         "long": timer.run("eval: LaRA on long", evaluate, lara, "long", B.eval_long, log_every=25),
+         "holdout": timer.run("eval: LaRA on held-out combinations", evaluate, lara, "single", B.eval_holdout,
+                              split="holdout")}
+    modes = {name: S["single"] if p is lara else timer.run(f"eval: {name}", evaluate, p, "single", B.eval_modes)
              for name, p in pols.items()}
     lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
-    abl = run_ablations(root, B, timer, seed0)
-    robust_pols = {"LaRA (main run)": lara, "LaRA (ablation budget)": Policy(f"{abl[LARA_ABL]['dir']}/stage3/ckpt.pt"),
+    abl = run_ablations(root, B, timer, evaluate)
+    robust_pols = {"LaRA (main run)": lara,
+                   "LaRA (ablation budget)": Policy(f"{abl[LARA_ABL]['dir']}/stage3/ckpt.pt"),
                    "no CoT (ablation budget)": Policy(f"{abl['no CoT']['dir']}/stage3/ckpt.pt")}
     robust = {}
     for pname, p in robust_pols.items():
@@ -499,18 +518,20 @@ def pipeline(args):
             if qname == "clean" and pname != "no CoT (ablation budget)":
                 robust[pname, qname] = S["single"] if p is lara else abl[LARA_ABL]["result"]
                 continue
-            robust[pname, qname] = timer.run(f"robustness: {pname}, {qname}", success_rate, p, "single",
-                                             B.robust_eval, perturb=fn, seed_start=seed0,
-                                             max_steps=B.max_steps or None)
+            robust[pname, qname] = timer.run(f"robustness: {pname}, {qname}", evaluate, p, "single",
+                                             B.robust_eval, perturb=fn)
     train_path = f"{root}/data/single.npz,{root}/data/long.npz"
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
              for name, ck in (("with EMA (tau_v = 0.99)", f"{root}/runs/ablations/stage1_full/ckpt.pt"),
                               ("without EMA (tau_v = 0)", f"{root}/runs/ablations/no_ema/stage1/ckpt.pt"))}
+    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, 16 if B.quick else 128)
     role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
                          f"{res_dir}/latents_pca.png", 8 if B.quick else 200)
     captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
-                         [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"], max_steps=B.max_steps or None)
-    summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions)
+                         [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"],
+                         max_steps=B.max_steps or None)
+    summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions,
+                            reliance)
     with open(f"{res_dir}/summary.md", "w") as f:
         f.write(summary)
     with open(f"{res_dir}/summary.json", "w") as f:
@@ -524,9 +545,10 @@ def pipeline(args):
 TARGETS = {"single": 0.9, "long": 0.7}   # the issue's targets for the LaRA policy
 
 
-def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions):
+def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions,
+                  reliance):
     cmd = "python eval.py --pipeline" + (" --quick" if B.quick else "")
-    out = [f"# LaRA-VLA-small: results", "",
+    out = ["# LaRA-VLA-small: results", "",
            f"Written by `{cmd}` on {machine_line()}; total {timer.times and sum(timer.times.values()) / 60:.1f} min."
            f" Evaluation seeds from {data.EVAL_SEED_START + args.seed} (training seeds are below "
            f"{data.EVAL_SEED_START}); policies act with the first {EXEC_HORIZON} actions of each chunk of "
@@ -582,6 +604,10 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
     out += ["## Latent analysis", "",
             md_table(["img_next latents (Stage I, reduced budget)", "effective rank"],
                      [(k, f"{v:.1f}") for k, v in erank.items()]), "",
+            "Does the policy look at the image? The main Stage I model's losses on training samples with their own "
+            "images and with the images shuffled across the batch (instruction, state and CoT text kept):", "",
+            md_table(["loss", "own images", "shuffled images"],
+                     [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}") for k, v in reliance.items()]), "",
             "![thinking latents](latents_pca.png)", "",
             "PCA of the three thinking latents of the main Stage III model on training samples: subtask (red), bbox "
             f"(green), reasoning (blue), instruction tokens' states (grey). Nearest-centroid accuracy of the role in "

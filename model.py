@@ -311,13 +311,17 @@ class VisionEncoder(nn.Module):
         super().__init__()
         d, self.grid = cfg.d_model, int(math.isqrt(cfg.n_vis))
         assert self.grid ** 2 == cfg.n_vis, "n_vis must be a square number"
-        self.conv = nn.Sequential(
-            nn.Conv2d(5, 32, 4, stride=2, padding=1), nn.GELU(),    # 64 -> 32 (RGB + x, y coordinates)
-            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),   # 32 -> 16
-            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.GELU(),  # 16 -> 8
-            nn.Conv2d(128, d, 3, stride=2, padding=1), nn.GELU(),   # 8 -> 4
-        )
-        self.proj = nn.Linear(d, d)  # the "projector" into the transformer's width
+        # GroupNorm after every conv: without it the default init shrinks the activations layer by layer until the
+        # image is a rounding error next to the coordinate channels, and the transformer learns to ignore it
+        chans = [5, 32, 64, d] + ([d] if self.grid < 8 else [])       # 64 -> 32 -> 16 -> 8 (-> 4)
+        layers = []
+        for i, (c_in, c_out) in enumerate(zip(chans[:-1], chans[1:])):
+            layers += [nn.Conv2d(c_in, c_out, 4 if i == 0 else 3, stride=2, padding=1), nn.GroupNorm(8, c_out),
+                       nn.GELU()]
+        self.conv = nn.Sequential(*layers)
+        # the "projector" into the transformer's width; its LayerNorm fixes the scale of the visual tokens, so the
+        # EMA targets of L_vis cannot drift to ever larger norms (they did without it: L_vis grew from 0.2 to 50)
+        self.proj = nn.Sequential(nn.Linear(d, d), nn.LayerNorm(d))
 
     def forward(self, image):
         B, H, W, _ = image.shape
@@ -325,7 +329,7 @@ class VisionEncoder(nn.Module):
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
                                 indexing="ij")
         x = torch.cat([x, xs.expand(B, 1, H, W), ys.expand(B, 1, H, W)], 1)   # (B, 5, H, W)
-        x = self.conv(x)                                           # (B, d, H/16, W/16)
+        x = self.conv(x)                                           # (B, d, H/16, W/16) or (B, d, H/8, W/8)
         if x.shape[-1] != self.grid:                               # other image sizes: pool to the grid
             x = F.adaptive_avg_pool2d(x, self.grid)
         return self.proj(x.flatten(2).transpose(1, 2))             # (B, Nv, d)
@@ -389,6 +393,15 @@ class LaRAVLA(nn.Module):
             nn.init.normal_(m.weight, std=0.02)
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)
+
+    @torch.no_grad()
+    def img_next_targets(self, image_next):
+        """z_{t+1}: the EMA encoder's tokens of the future frame pooled to the n_img_next grid, (B, 16, d)."""
+        z = self.vision_ema(image_next)                                  # (B, Nv, d)
+        g, n = self.vision_ema.grid, int(math.isqrt(self.cfg.n_img_next))
+        if g != n:
+            z = F.adaptive_avg_pool2d(z.transpose(1, 2).unflatten(2, (g, g)), n).flatten(2).transpose(1, 2)
+        return z
 
     def update_ema(self, tau=None):
         ema_update(self.vision_ema, self.vision, self.cfg.tau_v if tau is None else tau)
@@ -484,8 +497,7 @@ def vlm_losses(model, batch, use_cache=True):
     if is_next.any():
         B = h.shape[0]
         z_hat = h[is_next].view(B, model.cfg.n_img_next, -1)          # (B, 16, d) predicted visual latents
-        with torch.no_grad():
-            z = model.vision_ema(batch["image_next"])                  # (B, 16, d) EMA targets z_{t+1}
+        z = model.img_next_targets(batch["image_next"])               # (B, 16, d) EMA targets z_{t+1}
         out["L_vis"] = F.l1_loss(z_hat, z)
     else:
         out["L_vis"] = h.sum() * 0.0
@@ -642,13 +654,14 @@ class Generator:
 
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
-             max_cot=120, max_act=64, action_shape=(8, 4)):
+             max_cot=120, max_act=64, action_shape=(8, 4), generator=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
     mode "latent":   <|start_of_thinking|>, n_think latent passes, <|end_of_thinking|> (Stages II and III).
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
-    With a `dit` the chunk comes from flow matching on all hidden states; otherwise from greedy FAST decoding.
+    With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`); otherwise from
+    greedy FAST decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text}.
     """
     if mode not in ("explicit", "latent", "nocot"):
@@ -677,7 +690,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     out = {"cot": tok.decode(cot), "fast": None, "actions": None}
     if dit is not None:
         cond, pad = g.condition()
-        noise = torch.randn(1, *action_shape, device=image.device)
+        noise = torch.randn(1, *action_shape, generator=generator).to(image.device)   # generator: a CPU one
         out["actions"] = euler_sample(lambda a, t: dit(a, t, state, cond, pad), noise, dit.cfg.flow_steps)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
@@ -711,14 +724,15 @@ def save_checkpoint(path, stage, **parts):
 
 def load_checkpoint(path, expect_stage=None, hint=""):
     """Load a checkpoint and refuse a missing, corrupt or wrong-stage file with a message that says what to do."""
-    hint = hint or (f"run python {dict(zip(STAGES, ('stage1_explicit.py', 'stage2_curriculum.py', 'stage3_flow.py')))[expect_stage]}"
-                    if expect_stage else "retrain the stage that wrote it")
+    scripts = dict(zip(STAGES, ("stage1_explicit.py", "stage2_curriculum.py", "stage3_flow.py")))
+    hint = hint or (f"run python {scripts[expect_stage]}" if expect_stage else "retrain the stage that wrote it")
     if not os.path.exists(path):
         raise FileNotFoundError(f"checkpoint {path} not found: {hint} first")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle/zip errors differ by version; the message is what matters
-        raise ValueError(f"checkpoint {path} is corrupt or not a LaRA checkpoint ({type(e).__name__}): {hint}") from None
+        raise ValueError(f"checkpoint {path} is corrupt or not a LaRA checkpoint ({type(e).__name__}): "
+                         f"{hint}") from None
     if not isinstance(ck, dict) or ck.get("stage") not in STAGES:
         raise ValueError(f"checkpoint {path} is not a LaRA checkpoint: {hint}")
     if expect_stage is not None and ck["stage"] != expect_stage:

@@ -36,9 +36,32 @@ from model import (LaRAVLA, ModelConfig, build_model, count_params, load_checkpo
 
 
 @dataclass
-class Args:
+class TrainArgs:
+    """The knobs every stage has; each stage's Args adds its own."""
     data: str = "data/single.npz,data/long.npz"
     """dataset file(s) written by data.py, comma-separated (the training split)"""
+    weight_decay: float = 0.01
+    """AdamW weight decay"""
+    warmup: float = 0.1
+    """fraction of the steps spent in linear warm-up before the cosine decay (paper: 0.1)"""
+    grad_clip: float = 1.0
+    """clip the global gradient norm to this value"""
+    seed: int = 0
+    """seed for torch, numpy and the batch sampler"""
+    device: str = "auto"
+    """'auto' (cuda if available), 'cpu' or 'cuda'"""
+    threads: int = 2
+    """torch CPU threads"""
+    log_every: int = 50
+    """print a progress line and append metrics every this many steps"""
+    resume: bool = False
+    """continue from out/ckpt.pt at its step (Stage II: after its last finished sub-stage)"""
+    quick: bool = False
+    """smoke-run preset: a few steps (and, in Stage I and III, a small network)"""
+
+
+@dataclass
+class Args(TrainArgs):
     out: str = "runs/stage1"
     """output folder: ckpt.pt and metrics.jsonl"""
     steps: int = 3000
@@ -47,12 +70,6 @@ class Args:
     """samples per step (the paper: 12)"""
     lr: float = 2e-3
     """peak learning rate (the paper's 1e-5 is for fine-tuning a pretrained VLM; this one trains from scratch)"""
-    weight_decay: float = 0.01
-    """AdamW weight decay"""
-    warmup: float = 0.1
-    """fraction of the steps spent in linear warm-up before the cosine decay (paper: 0.1)"""
-    grad_clip: float = 1.0
-    """clip the global gradient norm to this value"""
     w_vis: float = 0.1
     """weight of L_vis (paper: 0.1 in Stage I)"""
     tau_v: float = 0.99
@@ -75,18 +92,8 @@ class Args:
     """transformer depth"""
     n_head: int = 4
     """attention heads"""
-    seed: int = 0
-    """seed for torch, numpy and the batch sampler"""
-    device: str = "auto"
-    """'auto' (cuda if available), 'cpu' or 'cuda'"""
-    threads: int = 2
-    """torch CPU threads"""
-    log_every: int = 50
-    """print a progress line and append metrics every this many steps"""
-    resume: bool = False
-    """continue from out/ckpt.pt at its step (same config)"""
-    quick: bool = False
-    """smoke-run preset: a few steps on a small model"""
+    n_vis: int = 16
+    """visual tokens per image, a square grid (16 = 4x4, 64 = 8x8)"""
 
 
 QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5)
@@ -96,23 +103,25 @@ QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5)
 # Config parsing: every dataclass field becomes a flag whose --help is the docstring under the field
 # ----------------------------------------------------------------------------------------------------------------
 def field_docs(cls):
-    """{field name: the docstring written under it} read from the class source."""
-    docs, body = {}, ast.parse(inspect.getsource(cls)).body[0].body
-    for node, nxt in zip(body, body[1:]):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            docs[node.target.id] = nxt.value.value
+    """{field name: the docstring written under it} read from the source of the class and its bases."""
+    docs = {}
+    for klass in reversed([k for k in cls.__mro__ if k is not object]):
+        body = ast.parse(inspect.getsource(klass)).body[0].body
+        for node, nxt in zip(body, body[1:]):
+            if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+                docs[node.target.id] = nxt.value.value
     return docs
 
 
 def parse_config(cls, argv=None, quick=None):
     """Build an argparse parser from the dataclass `cls`; `--quick` applies the `quick` preset (explicit flags win)."""
-    p = argparse.ArgumentParser(description=sys.modules[cls.__module__].__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=sys.modules[cls.__module__].__doc__.split("\n\n")[0])
     docs = field_docs(cls)
     for f in fields(cls):
         flag = "--" + f.name.replace("_", "-")
         if f.type in (bool, "bool"):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=docs.get(f.name, ""))
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
+                           help=f"{docs.get(f.name, '')} (default: {f.default})")
         else:
             typ = {"int": int, "float": float, "str": str}.get(f.type, f.type)
             p.add_argument(flag, type=typ, default=None, help=f"{docs.get(f.name, '')} (default: {f.default})")
@@ -221,8 +230,9 @@ def build_dataset(path, mode, tok, fast, dcfg):
                                 actions=(mode != "stage3"), horizon=dcfg["horizon"], future=dcfg["future"])
 
 
-def tokenizer_state(tok, fast):
-    return {"text": tok.state_dict(), "fast": fast.state_dict()}
+def data_parts(tok, fast):
+    """What a checkpoint needs to turn observations into tokens and tokens into actions."""
+    return {"tokenizers": {"text": tok.state_dict(), "fast": fast.state_dict()}, "state_stats": data.STATE_STATS}
 
 
 def data_config(args):
@@ -251,7 +261,7 @@ def main(argv=None):
     else:
         tok, fast = data.build_tokenizers(args.data, horizon=args.horizon)
         model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=args.d_model, n_layer=args.n_layer,
-                                    n_head=args.n_head, tau_v=args.tau_v)).to(device)
+                                    n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start)
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
@@ -273,7 +283,7 @@ def main(argv=None):
     model.train()
     train_steps(opt, loss_fn, params, args.steps, args, progress, start=start, after_step=after_step)
     save_checkpoint(ckpt_path, "stage1", model=model.state_dict(), model_config=asdict(model.cfg),
-                    tokenizers=tokenizer_state(tok, fast), state_stats=data.STATE_STATS, data_config=data_config(args), args=asdict(args),
+                    data_config=data_config(args), args=asdict(args), **data_parts(tok, fast),
                     step=args.steps, metrics=progress.last, optimizer=opt.state_dict())
     print(f"stage1: saved {ckpt_path} at step {args.steps}")
     return progress.last

@@ -18,21 +18,16 @@ import os
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import torch
-
-import data
 
 from model import build_model, load_checkpoint, load_tokenizers, save_checkpoint, vlm_losses
-from stage1_explicit import (Progress, Sampler, build_dataset, data_config, make_optimizer, parse_config, setup,
-                             to_device, tokenizer_state, train_steps)
+from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, data_parts, make_optimizer, parse_config, setup,
+                             to_device, train_steps)
 
 
 @dataclass
-class Args:
+class Args(TrainArgs):
     init: str = "runs/stage1/ckpt.pt"
     """the Stage I checkpoint to start from"""
-    data: str = "data/single.npz,data/long.npz"
-    """dataset file(s) written by data.py, comma-separated (the training split)"""
     out: str = "runs/stage2"
     """output folder: ckpt.pt and metrics.jsonl"""
     steps_per_substage: int = 500
@@ -41,12 +36,6 @@ class Args:
     """samples per step (the paper: 16)"""
     lr: float = 1e-3
     """peak learning rate of each sub-stage (each restarts the cosine schedule with a fresh AdamW)"""
-    weight_decay: float = 0.01
-    """AdamW weight decay"""
-    warmup: float = 0.1
-    """warm-up fraction of each sub-stage's schedule (paper: 0.1)"""
-    grad_clip: float = 1.0
-    """clip the global gradient norm to this value"""
     w_vis: float = 0.2
     """weight of L_vis (paper: 0.2 in Stage II)"""
     anneal_cot: bool = True
@@ -57,18 +46,6 @@ class Args:
     """EMA target for L_vis; --no-ema uses the online encoder under a stop-gradient (ablation)"""
     ema_every: int = 1
     """update the EMA target every this many steps"""
-    seed: int = 0
-    """seed for torch, numpy and the batch sampler"""
-    device: str = "auto"
-    """'auto' (cuda if available), 'cpu' or 'cuda'"""
-    threads: int = 2
-    """torch CPU threads"""
-    log_every: int = 50
-    """print a progress line and append metrics every this many steps"""
-    resume: bool = False
-    """continue from out/ckpt.pt after the last finished sub-stage"""
-    quick: bool = False
-    """smoke-run preset: a few steps per sub-stage"""
 
 
 QUICK = dict(steps_per_substage=8, batch_size=8, log_every=4)
@@ -122,7 +99,7 @@ def main(argv=None):
         train_steps(opt, loss_fn, params, args.steps_per_substage, args, progress, offset=offset,
                     after_step=after_step)
         save_checkpoint(ckpt_path, "stage2", model=model.state_dict(), model_config=asdict(model.cfg),
-                        tokenizers=tokenizer_state(tok, fast), state_stats=data.STATE_STATS, data_config=dcfg, args=asdict(args),
+                        data_config=dcfg, args=asdict(args), **data_parts(tok, fast),
                         stage1_args=ck.get("stage1_args", ck["args"]), substage=k,
                         step=k * args.steps_per_substage, metrics=progress.last)
         print(f"stage2: saved {ckpt_path} after sub-stage {k} (step {k * args.steps_per_substage})")

@@ -19,24 +19,18 @@ at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone
 import os
 from dataclasses import asdict, dataclass
 
-import torch
-
-import data
-
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers, save_checkpoint)
-from stage1_explicit import Progress, Sampler, build_dataset, make_optimizer, parse_config, setup, to_device, \
-    tokenizer_state, train_steps
+from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, data_parts, make_optimizer, parse_config, setup,
+                             to_device, train_steps)
 
 
 @dataclass
-class Args:
+class Args(TrainArgs):
     init: str = "runs/stage2/ckpt.pt"
     """the checkpoint to start from: Stage II (default); a Stage I one with --init-stage stage1 (ablations)"""
     init_stage: str = "stage2"
     """which stage wrote --init: 'stage2', or 'stage1' for the ablation variants that skip the curriculum"""
-    data: str = "data/single.npz,data/long.npz"
-    """dataset file(s) written by data.py, comma-separated (the training split)"""
     out: str = "runs/stage3"
     """output folder: ckpt.pt and metrics.jsonl"""
     steps: int = 2000
@@ -49,12 +43,6 @@ class Args:
     """the DiT's learning rate over the VLM's (paper: 1e-4 / 1e-5 = 10)"""
     freeze_vlm: bool = False
     """train the DiT alone on frozen VLM states"""
-    weight_decay: float = 0.01
-    """AdamW weight decay"""
-    warmup: float = 0.1
-    """fraction of the steps spent in linear warm-up (paper: 0.1)"""
-    grad_clip: float = 1.0
-    """clip the global gradient norm to this value"""
     dit_d_model: int = 128
     """DiT width"""
     dit_layers: int = 4
@@ -67,18 +55,6 @@ class Args:
     """Euler steps at inference (official code: 4)"""
     tau_dist: str = "uniform"
     """flow time distribution in training: 'uniform' (paper) or 'beta' (Beta(1.5, 1))"""
-    seed: int = 0
-    """seed for torch, numpy and the batch sampler"""
-    device: str = "auto"
-    """'auto' (cuda if available), 'cpu' or 'cuda'"""
-    threads: int = 2
-    """torch CPU threads"""
-    log_every: int = 50
-    """print a progress line and append metrics every this many steps"""
-    resume: bool = False
-    """continue from out/ckpt.pt at its step (same config)"""
-    quick: bool = False
-    """smoke-run preset: a few steps on a small DiT"""
 
 
 QUICK = dict(steps=20, batch_size=8, dit_d_model=64, dit_layers=2, log_every=5)
@@ -144,7 +120,7 @@ def main(argv=None):
     dit.train()
     train_steps(opt, loss_fn, list(dit.parameters()) + vlm_params, args.steps, args, progress, start=start)
     save_checkpoint(ckpt_path, "stage3", model=model.state_dict(), model_config=asdict(model.cfg),
-                    dit=dit.state_dict(), dit_config=asdict(dit_cfg), tokenizers=tokenizer_state(tok, fast), state_stats=data.STATE_STATS,
+                    dit=dit.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
                     data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
                     metrics=progress.last, optimizer=opt.state_dict())
     print(f"stage3: saved {ckpt_path} at step {args.steps}")

@@ -1,0 +1,82 @@
+"""End to end: the quick pipeline (data, Stages I-III, every evaluation) and the evaluation harness on its output."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+import eval as ev
+
+
+@pytest.fixture(scope="module")
+def quick_root(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("pipeline"))
+    ev.main(["--pipeline", "--quick", "--root", root])
+    return root
+
+
+def test_quick_pipeline_writes_every_table_and_figure(quick_root):
+    text = open(os.path.join(quick_root, "results", "summary.md")).read()
+    for section in ("## Training", "## Closed-loop success", "## Inference modes and latency", "## Robustness",
+                    "## Ablation: forms of CoT supervision", "## CoT supervision vs inference-time reasoning",
+                    "## Latent analysis", "## Rollouts"):
+        assert section in text, f"summary.md lacks {section}"
+    for png in ("rollouts.png", "latents_pca.png"):
+        with open(os.path.join(quick_root, "results", png), "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    S = json.load(open(os.path.join(quick_root, "results", "summary.json")))["success"]
+    assert set(S) == {"single", "long", "holdout"}
+    assert all(0.0 <= r["rate"] <= 1.0 and r["n"] >= 1 for r in S.values())
+
+
+def test_eval_of_a_tiny_trained_checkpoint_returns_a_rate(quick_root):
+    policy = ev.Policy(os.path.join(quick_root, "runs", "stage3", "ckpt.pt"))
+    assert policy.mode == "latent" and policy.dit is not None
+    r = ev.success_rate(policy, "single", episodes=2, max_steps=12)
+    assert 0.0 <= r["rate"] <= 1.0 and r["n"] == 2 and sum(n for _, n in r["families"].values()) == 2
+    lo, hi = r["ci"]
+    assert 0.0 <= lo <= r["rate"] <= hi <= 1.0
+
+
+def test_policy_actions_are_valid_env_actions(quick_root):
+    import sim
+    env = sim.PickPlaceEnv("single")
+    obs, info = env.reset(seed=ev.data.EVAL_SEED_START)
+    for mode in ("latent", "nocot"):
+        policy = ev.Policy(os.path.join(quick_root, "runs", "stage3", "ckpt.pt"), mode=mode)
+        policy.reset(info["instruction"])
+        chunk, _ = policy.chunk(obs)
+        assert chunk.shape == (ev.data.HORIZON, 4) and np.all(np.abs(chunk) <= 1) and np.isfinite(chunk).all()
+    env.close()
+
+
+class RecordingPolicy:
+    def __init__(self):
+        self.seen = []
+
+    def reset(self, instruction):
+        self.instruction = instruction
+
+    def chunk(self, obs):
+        self.seen.append((self.instruction, obs["image"].tobytes()))
+        return np.zeros((8, 4)), ""
+
+
+def test_latency_times_every_mode_on_the_same_inputs():
+    pols = {"a": RecordingPolicy(), "b": RecordingPolicy(), "c": RecordingPolicy()}
+    out = ev.latency(pols, n_calls=5)
+    assert set(out) == set(pols) and all(r["n"] == 5 and r["p90_ms"] >= r["median_ms"] >= 0 for r in out.values())
+    assert pols["a"].seen == pols["b"].seen == pols["c"].seen          # warm-up + 5 timed calls, same inputs
+    assert len(pols["a"].seen) == 6 and len(set(pols["a"].seen)) >= 5
+
+
+def test_perturbed_rollouts_see_perturbed_images():
+    """The robustness runs hand the policy the perturbed observation, not the clean one."""
+    import sim
+    seen = RecordingPolicy()
+    seen.act = lambda obs: (seen.seen.append(obs["image"].copy()), np.zeros(4))[1]
+    env = sim.PickPlaceEnv("single", max_steps=3)
+    ev.rollout(seen, env, ev.data.EVAL_SEED_START, perturb=lambda img, rng: 255 - img)
+    clean, _ = env.reset(seed=ev.data.EVAL_SEED_START)
+    assert np.array_equal(seen.seen[0], 255 - clean["image"])
+    env.close()
