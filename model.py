@@ -654,7 +654,7 @@ class Generator:
 
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
-             max_cot=120, max_act=64, action_shape=(8, 4), generator=None):
+             max_cot=100, max_act=64, action_shape=(8, 4), generator=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
