@@ -398,7 +398,6 @@ class SequenceDataset:
         self.mode, self.tok, self.horizon = mode, tok, horizon
         self.img_next = (mode != "nocot") if img_next is None else bool(img_next)
         self.actions = (mode != "stage3") if actions is None else bool(actions)
-        self.state_stats = STATE_STATS
         self.images = d["images"]
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample

@@ -156,9 +156,8 @@ def cosine_lr(step, total, warmup):
 
 def make_optimizer(groups, weight_decay):
     """AdamW over parameter groups [(params, peak_lr), ...]; each group remembers its peak as 'base_lr'."""
-    opt = torch.optim.AdamW([{"params": [p for p in ps if p.requires_grad], "lr": lr, "base_lr": lr}
-                             for ps, lr in groups], weight_decay=weight_decay)
-    return opt
+    return torch.optim.AdamW([{"params": [p for p in ps if p.requires_grad], "lr": lr, "base_lr": lr}
+                              for ps, lr in groups], weight_decay=weight_decay)
 
 
 def to_device(batch, device):
@@ -204,14 +203,12 @@ class Progress:
         self.sums, self.n, self.t0 = {}, 0, time.time()
 
 
-def train_steps(opt, loss_fn, params, n_steps, args, progress, start=0, schedule_total=None, offset=0,
-                after_step=None):
+def train_steps(opt, loss_fn, params, n_steps, args, progress, start=0, offset=0, after_step=None):
     """The inner loop shared by the stages: loss_fn(step) -> (loss, {term: value}); AdamW, cosine, clipping.
     `offset` shifts the printed/logged step (a sub-stage inside a longer stage)."""
-    total = schedule_total or n_steps
     progress.t0 = time.time()   # time per step excludes the set-up before the loop
     for step in range(start, n_steps):
-        mult = cosine_lr(step, total, args.warmup)
+        mult = cosine_lr(step, n_steps, args.warmup)
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * mult
         loss, terms = loss_fn(step)

@@ -100,7 +100,6 @@ def main(argv=None):
     sample = Sampler(dataset, args.batch_size, args.seed + start)
     if args.freeze_vlm:
         model.requires_grad_(False)
-    model.vision_ema.requires_grad_(False)
     vlm_params = [p for p in model.parameters() if p.requires_grad]
     groups = [(list(dit.parameters()), args.lr * args.dit_lr_mult)] + ([(vlm_params, args.lr)] if vlm_params else [])
     opt = make_optimizer(groups, args.weight_decay)
