@@ -39,9 +39,9 @@ import numpy as np
 import torch
 
 import sim
-from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer
+from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2          # 2: BBox as location words
 EVAL_SEED_START = 1_000_000
 HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
 N_IMG_NEXT = 16            # <img_next> tokens per sequence (paper: 16)
@@ -61,10 +61,14 @@ def regenerate_hint(path):
 # ----------------------------------------------------------------------------------------------------------------
 # 1. Collection with the scripted expert
 # ----------------------------------------------------------------------------------------------------------------
-def record_episode(env, seed):
-    """One seeded expert episode, recorded per step (the observation before the action). None if it failed."""
+def record_episode(env, seed, noise=0.0):
+    """One seeded expert episode, recorded per step (the observation before the action). None if it failed.
+
+    noise > 0 is DART (Laskey et al. 2017): the env executes the expert's action plus Gaussian noise of that std on
+    the motion, but the expert's own action is what gets recorded, so the data show how to recover from a drift."""
     obs, info = env.reset(seed=seed)
     task, expert = info["task"], sim.ScriptedExpert(env, seed=seed)
+    rng = np.random.default_rng([seed, 7])
     rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
                            "object_bboxes")}
     for _ in range(env.max_steps):
@@ -77,7 +81,10 @@ def record_episode(env, seed):
         rec["object_pos"].append([env.body_pos(n) for n in task.targets])
         rec["container_pos"].append(env.body_pos(task.container))
         rec["object_bboxes"].append([env.bbox(n) for n in task.targets])
-        obs, _, terminated, truncated, info = env.step(a)
+        executed = a.copy()
+        if noise > 0:
+            executed[:3] = np.clip(a[:3] + rng.normal(0, noise, 3), -1, 1)
+        obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             break
     if not info["success"]:
@@ -88,13 +95,13 @@ def record_episode(env, seed):
     return ep
 
 
-def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True):
-    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated."""
+def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True, noise=0.0):
+    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated (noise: DART)."""
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
     episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
     while len(episodes) < n_episodes:
         assert seed < EVAL_SEED_START, f"training seed {seed} reached the evaluation seeds (>= {EVAL_SEED_START})"
-        ep = record_episode(env, seed)
+        ep = record_episode(env, seed, noise)
         if ep is not None:
             ep.update(annotate_episode(ep))
             episodes.append(ep)
@@ -203,6 +210,11 @@ def subtask_text(kind, obj, container):
             "retreat": f"retreat from the {container}"}[kind]
 
 
+def bbox_text(box):
+    """[x1 y1 x2 y2] in [0, 1] -> "BBox: [<loc9><loc33><loc14><loc38>]." (one location word per coordinate)."""
+    return "BBox: [" + "".join(loc_word(v) for v in box) + "]."
+
+
 def annotate(states, actions, object_pos, object_bboxes, obj_names, container_name):
     """The CoT annotations of one trajectory: per step the segment, its target, the gripper state and the three
     CoT parts "Subtask: ...", "BBox: [...]", "Reasoning: ..." (the format of DESIGN.md, "The sequence").
@@ -220,7 +232,7 @@ def annotate(states, actions, object_pos, object_bboxes, obj_names, container_na
             out["segment_target"].append(k)
             out["bbox"].append(box)
             out["cot_subtask"].append(f"Subtask: {sub}.")
-            out["cot_bbox"].append("BBox: [" + " ".join(f"{v:.4f}" for v in box) + "].")
+            out["cot_bbox"].append(bbox_text(box))
             out["cot_reasoning"].append(f"Reasoning: {reasoning_text(ee[t], ee[min(t + 1, T - 1)], goal, gripper[t])}.")
     out = {k: np.asarray(v) for k, v in out.items()}
     out["gripper"] = np.asarray(gripper)
@@ -398,7 +410,7 @@ class SequenceDataset:
         self.mode, self.tok, self.horizon = mode, tok, horizon
         self.img_next = (mode != "nocot") if img_next is None else bool(img_next)
         self.actions = (mode != "stage3") if actions is None else bool(actions)
-        self.images = d["images"]
+        self.data, self.images = d, d["images"]
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
         self.episode = d["episode"]
@@ -468,7 +480,11 @@ def collate(samples, pad_id=0):
         tokens[b, P:P + n], types[b, P:P + n] = s["tokens"], s["types"]
         cot[b, P:P + n], act[b, P:P + n], role[b, P:P + n] = s["cot_mask"], s["act_mask"], s["role"]
     stack = lambda k: torch.from_numpy(np.stack([s[k] for s in samples]))
+    instr = np.zeros((B, P), np.int64)      # the prompt again, right-padded: the FiLM encoder's instruction
+    for b, s in enumerate(samples):
+        instr[b, :len(s["prefix"])] = s["prefix"]
     return {"tokens": torch.from_numpy(tokens), "types": torch.from_numpy(types), "cot_mask": torch.from_numpy(cot),
+            "instr": torch.from_numpy(instr),
             "act_mask": torch.from_numpy(act), "role": torch.from_numpy(role), "image": stack("image"),
             "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions")}
 
@@ -518,6 +534,8 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=200, help="successful episodes to keep")
     p.add_argument("--out", default=None, help="dataset file to write (default data/<suite>.npz)")
     p.add_argument("--seed-start", type=int, default=0, help="first training seed (must stay below EVAL_SEED_START)")
+    p.add_argument("--dart-noise", type=float, default=0.0,
+                   help="DART: std of the Gaussian noise added to the executed motion (the expert's action is recorded)")
     p.add_argument("--split", default="train", choices=["train", "all"],
                    help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
     p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")
@@ -529,7 +547,7 @@ def main(argv=None):
         return bench_batch(args.bench_batch)
     out = args.out or f"data/{args.suite}.npz"
     t0 = time.time()
-    episodes = collect(args.suite, args.episodes, args.seed_start, args.split)
+    episodes = collect(args.suite, args.episodes, args.seed_start, args.split, noise=args.dart_noise)
     save_dataset(out, episodes, args.suite)
     print(f"wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB); total time {time.time() - t0:.1f}s")
 

@@ -12,6 +12,7 @@ saw (data.EVAL_SEED_START and up).
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs
 """
 import functools
+import re
 import json
 import math
 import os
@@ -28,8 +29,8 @@ import torch
 import data
 import sim
 from model import (IMG_NEXT, THINK, TEXT, ActionExpert, DiTConfig, build_model, generate, load_checkpoint,
-                   load_tokenizers)
-from stage1_explicit import parse_config
+                   load_tokenizers, loc_value, LOC_WORDS)
+from stage1_explicit import image_reliance, parse_config
 
 HOLDOUT = sim.HOLDOUT
 EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
@@ -256,20 +257,98 @@ def collect_latents(ck, dataset_path, n=256, seed=0):
     return out
 
 
+BBOX_RE = re.compile(r"BBox: \[(<loc\d+>)(<loc\d+>)(<loc\d+>)(<loc\d+>)\]")
+
+
+def parse_bbox(cot):
+    """The [x1 y1 x2 y2] of "BBox: [<loc..>x4]" in a decoded CoT, or None if the model wrote no well-formed box."""
+    m = BBOX_RE.search(cot)
+    return None if m is None else np.array([loc_value(w) for w in m.groups()])
+
+
+def iou(a, b):
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
 @torch.no_grad()
-def image_reliance(ck_path, dataset_path, n=128, seed=0):
-    """Does the model look at the image? Its Stage I losses on n training samples with their own images and with
-    the images shuffled across the batch (instruction, state and CoT kept). Equal numbers mean the image is ignored."""
-    from model import vlm_losses
-    ck = load_checkpoint(ck_path)
-    model = build_model(ck).eval()
-    tok, fast = load_tokenizers(ck)
-    ds = data.SequenceDataset(data.load_dataset(dataset_path), tok, fast, mode="stage1", img_next=ck["data_config"]
-                              ["img_next"], horizon=ck["data_config"]["horizon"])
-    b = ds.batch(np.random.default_rng(seed).choice(len(ds), n, replace=False))
-    shuffled = {**b, "image": b["image"][torch.randperm(n, generator=torch.Generator().manual_seed(seed))]}
-    return {k: {"own": vlm_losses(model, b)[k].item(), "shuffled": vlm_losses(model, shuffled)[k].item()}
-            for k in ("L_cot", "L_act_dis")}
+def bbox_at_start(ck, suite="single", episodes=100, split="train"):
+    """Grounding before anything has moved: on `episodes` evaluation seeds, decode the explicit CoT of a Stage I model
+    at t = 0 and compare its BBox with env.bbox of the first target. A missing or malformed box counts as IoU 0.
+    Returns {'iou': mean IoU, 'hit': share with IoU >= 0.5, 'centre_err': mean centre distance (image widths), 'n'}."""
+    policy = Policy(ck, mode="explicit")
+    env = sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split)
+    ious, errs = [], []
+    for i in range(episodes):
+        obs, info = env.reset(seed=data.EVAL_SEED_START + i)
+        policy.reset(info["instruction"])
+        box = parse_bbox(policy.chunk(obs)[1])
+        true = env.bbox(info["task"].targets[0])
+        ious.append(0.0 if box is None else iou(box, true))
+        errs.append(1.0 if box is None else float(np.linalg.norm((box[:2] + box[2:] - true[:2] - true[2:]) / 2)))
+    env.close()
+    return {"iou": float(np.mean(ious)), "hit": float(np.mean(np.array(ious) >= 0.5)),
+            "centre_err": float(np.mean(errs)), "n": episodes}
+
+
+@torch.no_grad()
+def bbox_attention(ck, seeds, suite="single"):
+    """Where does the model look when it writes the BBox? For each evaluation seed at t = 0: decode the explicit CoT,
+    run it once more with the attention weights kept, and average, over layers, heads and the positions that predict
+    the four location words, the attention to the image tokens. Returns [(image, (g, g) attention map, decoded box,
+    true box)]."""
+    policy = Policy(ck, mode="explicit")
+    model, tok = policy.model, policy.tok
+    env = sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT)
+    loc_ids = {tok.ids[w] for w in LOC_WORDS}
+    g = model.vision.grid
+    out = []
+    for seed in seeds:
+        obs, info = env.reset(seed=seed)
+        policy.reset(info["instruction"])
+        cot = policy.chunk(obs)[1]
+        ids = policy.prompt + tok.encode(cot)
+        batch = {"image": torch.as_tensor(obs["image"][None]), "instr": torch.tensor([policy.prompt]),
+                 "state": torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
+                 "tokens": torch.tensor([ids]), "types": torch.full((1, len(ids)), TEXT)}
+        for blk in model.blocks:
+            blk.keep_attn = True
+        model(batch)
+        n_pre = model.cfg.n_vis + 1
+        queries = [n_pre + p - 1 for p, i in enumerate(ids) if i in loc_ids]   # the positions that predict them
+        att = torch.stack([blk.attn[0, :, queries, :model.cfg.n_vis] for blk in model.blocks]) if queries else None
+        for blk in model.blocks:
+            blk.keep_attn, blk.attn = False, None
+        amap = np.zeros((g, g)) if att is None else att.mean((0, 1, 2)).reshape(g, g).numpy()
+        out.append((obs["image"], amap, parse_bbox(cot), env.bbox(info["task"].targets[0])))
+    env.close()
+    return out
+
+
+def draw_box(img, box, rgb):
+    """Outline a normalised [x1 y1 x2 y2] box on an image in place."""
+    H, W = img.shape[:2]
+    x1, y1, x2, y2 = (np.clip(np.array(box) * [W, H, W, H], 0, [W - 1, H - 1, W - 1, H - 1])).astype(int)
+    img[y1, x1:x2 + 1] = img[y2, x1:x2 + 1] = rgb
+    img[y1:y2 + 1, x1] = img[y1:y2 + 1, x2] = rgb
+
+
+def attention_png(path, frames, scale=4):
+    """bbox_attention's frames -> one PNG: each frame with the attention map as a heat overlay, the true box in
+    green and the decoded box in yellow."""
+    tiles = []
+    for image, amap, box, true in frames:
+        big = image.repeat(scale, 0).repeat(scale, 1).astype(np.float64)
+        heat = np.kron(amap / max(amap.max(), 1e-9), np.ones((big.shape[0] // amap.shape[0],) * 2))
+        tile = (0.45 * big + 0.55 * heat[..., None] * np.array([255.0, 40.0, 0.0])).clip(0, 255).astype(np.uint8)
+        draw_box(tile, true, (0, 255, 0))
+        if box is not None:
+            draw_box(tile, box, (255, 255, 0))
+        tiles.append(tile)
+    write_png(path, frame_strip([tiles], scale=1))
 
 
 def pca_2d(X):

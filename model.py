@@ -39,16 +39,30 @@ SPECIALS = ["<pad>", "<bos>", "<eos>", "<img_next>", "<|start_of_thinking|>", "<
 # Pre-tokenisation: words keep their leading space, digits are split one by one (so "0.5664" needs only the ten
 # digits and "."), other symbols stand alone, runs of whitespace are one piece. Concatenating the pieces gives back
 # the string exactly, which is what makes decode(encode(s)) == s.
-PRETOKEN = re.compile(r" ?[A-Za-z]+| ?\d| ?[^\sA-Za-z\d]|\s+")
+PRETOKEN = re.compile(r"<loc\d+>| ?[A-Za-z]+| ?\d| ?[^\sA-Za-z\d]|\s+")
 _SPECIAL_SPLIT = re.compile("(" + "|".join(re.escape(s) for s in SPECIALS) + ")")
 _CHARS = [chr(c) for c in range(32, 127)] + ["\t", "\n"]  # printable ASCII: the fallback for unseen words
+# BBox coordinates as location words, one per coordinate (PaliGemma, Pix2Seq): bin i of N_LOC covers pixels
+# [i, i + 1) of a 64-pixel image. A from-scratch model grounds these; it does not ground 4-decimal digits (measured).
+N_LOC = 64
+LOC_WORDS = [f"<loc{i}>" for i in range(N_LOC)]
+
+
+def loc_word(v):
+    """A normalised coordinate in [0, 1] -> its location word."""
+    return LOC_WORDS[min(N_LOC - 1, max(0, int(v * N_LOC)))]
+
+
+def loc_value(word):
+    """A location word -> the centre of its bin in [0, 1]."""
+    return (int(word[4:-1]) + 0.5) / N_LOC
 
 
 class TextTokenizer:
     """Word-level tokenizer with a character fallback, plus `n_action` FAST action ids after the text vocabulary.
 
-    ids: [0, 7) specials (pad = 0), then printable ASCII characters, then the words seen by `fit`, then the action
-    tokens [action_offset, vocab_size). Special-token strings inside a text are encoded to their ids.
+    ids: [0, 7) specials (pad = 0), then printable ASCII characters, the N_LOC location words, then the words seen
+    by `fit`, then the action tokens [action_offset, vocab_size). Special-token strings inside a text are encoded to their ids.
     """
 
     def __init__(self, words=(), n_action=0):
@@ -58,7 +72,7 @@ class TextTokenizer:
         self._set_words(words)
 
     def _set_words(self, words):
-        base = SPECIALS + _CHARS
+        base = SPECIALS + _CHARS + LOC_WORDS
         self.vocab = base + [w for w in words if w not in set(base)]
         self.ids = {s: i for i, s in enumerate(self.vocab)}
 
@@ -114,7 +128,7 @@ class TextTokenizer:
 
     @classmethod
     def from_state(cls, d):
-        base = SPECIALS + _CHARS
+        base = SPECIALS + _CHARS + LOC_WORDS
         if d.get("kind") != "TextTokenizer" or d["vocab"][:len(base)] != base:
             raise ValueError("not a TextTokenizer state (or one from an incompatible version): retrain the model")
         return cls(d["vocab"][len(base):], d["n_action"])
@@ -296,16 +310,49 @@ class ModelConfig:
     n_head: int = 4
     n_vis: int = 16          # Nv visual tokens per image (a 4x4 grid)
     n_img_next: int = 16     # IMG_NEXT tokens, the paper's 16 predicted visual latents
-    state_dim: int = 4
+    state_dim: int = 2       # the VLM's state token: ee z and gripper opening only (VLM_STATE), never x, y
     max_len: int = 320
     tau_v: float = 0.99      # EMA decay of the target encoder (paper: tau_v)
+    film: bool = True        # condition the conv net on the instruction (FiLM); False: late fusion only (ablation)
+    d_instr: int = 64        # width of the instruction encoder that makes the FiLM parameters
+
+
+# Columns of the normalised state [x, y, z, opening] that the VLM reads. x and y are left out: the expert heads
+# straight for its target, so the end effector's x, y tell where the target is, and a model that reads them never
+# learns to look (measured: image reliance exactly zero with them). z and the opening give nothing away.
+VLM_STATE = (2, 3)
+
+
+class InstructionFiLM(nn.Module):
+    """Instruction ids (B, L) -> per conv layer a FiLM scale and shift (Perez et al. 2018; RT-1 and CLIPort condition
+    their image encoders the same way). A GRU reads the words in order, so "red cube ... blue bowl" differs from
+    "blue cube ... red bowl". Zero-initialised: at the start the conv net is the unconditioned one."""
+
+    def __init__(self, cfg, widths):
+        super().__init__()
+        self.emb = nn.Embedding(cfg.vocab_size, cfg.d_instr)
+        self.gru = nn.GRU(cfg.d_instr, cfg.d_instr, batch_first=True)
+        self.heads = nn.ModuleList([nn.Linear(cfg.d_instr, 2 * c) for c in widths])
+        for h in self.heads:
+            nn.init.zeros_(h.weight)
+            nn.init.zeros_(h.bias)
+
+    def forward(self, instr):
+        lengths = (instr != 0).sum(1).clamp(min=1).cpu()                      # pad id is 0
+        packed = nn.utils.rnn.pack_padded_sequence(self.emb(instr), lengths, batch_first=True, enforce_sorted=False)
+        e = self.gru(packed)[1][0]                                             # (B, d_instr): the last hidden state
+        return [h(e)[:, :, None, None].chunk(2, dim=1) for h in self.heads]   # [(gamma, beta) each (B, c, 1, 1)]
 
 
 class VisionEncoder(nn.Module):
-    """uint8 image (B, H, W, 3) -> (B, Nv, d) visual tokens: a small conv net down to a grid, then a projector.
+    """uint8 image (B, H, W, 3) [+ instruction ids (B, L)] -> (B, Nv, d) visual tokens: a small conv net down to a
+    grid, FiLM-conditioned on the instruction, then a projector.
 
     Two coordinate channels (CoordConv) and learned strided downsampling (not average pooling) keep where things
-    are: with 16 tokens for a 64 x 64 image each token covers 16 x 16 pixels, and the objects are about 6 px wide."""
+    are: with 16 tokens for a 64 x 64 image each token covers 16 x 16 pixels, and the objects are about 6 px wide.
+    FiLM lets each pixel's features say "this is the named object" (a local test of colour and shape); without it the
+    transformer must bind the phrase to one of 4-5 things through attention, which a from-scratch model does not
+    learn in a CPU budget (measured: no grounding in 6,000 steps)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -314,22 +361,28 @@ class VisionEncoder(nn.Module):
         # GroupNorm after every conv: without it the default init shrinks the activations layer by layer until the
         # image is a rounding error next to the coordinate channels, and the transformer learns to ignore it
         chans = [5, 32, 64, d] + ([d] if self.grid < 8 else [])       # 64 -> 32 -> 16 -> 8 (-> 4)
-        layers = []
-        for i, (c_in, c_out) in enumerate(zip(chans[:-1], chans[1:])):
-            layers += [nn.Conv2d(c_in, c_out, 4 if i == 0 else 3, stride=2, padding=1), nn.GroupNorm(8, c_out),
-                       nn.GELU()]
-        self.conv = nn.Sequential(*layers)
+        self.convs = nn.ModuleList([nn.Conv2d(c_in, c_out, 4 if i == 0 else 3, stride=2, padding=1)
+                                    for i, (c_in, c_out) in enumerate(zip(chans[:-1], chans[1:]))])
+        self.norms = nn.ModuleList([nn.GroupNorm(8, c) for c in chans[1:]])
+        self.film = InstructionFiLM(cfg, chans[1:]) if cfg.film else None
         # the "projector" into the transformer's width; its LayerNorm fixes the scale of the visual tokens, so the
         # EMA targets of L_vis cannot drift to ever larger norms (they did without it: L_vis grew from 0.2 to 50)
         self.proj = nn.Sequential(nn.Linear(d, d), nn.LayerNorm(d))
 
-    def forward(self, image):
+    def forward(self, image, instr=None):
         B, H, W, _ = image.shape
         x = image.permute(0, 3, 1, 2).float() / 127.5 - 1.0        # (B, 3, H, W) in [-1, 1]
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
                                 indexing="ij")
         x = torch.cat([x, xs.expand(B, 1, H, W), ys.expand(B, 1, H, W)], 1)   # (B, 5, H, W)
-        x = self.conv(x)                                           # (B, d, H/16, W/16) or (B, d, H/8, W/8)
+        if self.film is not None and instr is None:
+            raise ValueError("this vision encoder is conditioned on the instruction (FiLM): pass its token ids")
+        films = self.film(instr) if self.film is not None else [None] * len(self.convs)
+        for conv, norm, gb in zip(self.convs, self.norms, films):
+            x = norm(conv(x))
+            if gb is not None:
+                x = x * (1 + gb[0]) + gb[1]                         # FiLM: gamma, beta from the instruction
+            x = F.gelu(x)                                          # (B, c, H/2^i, W/2^i)
         if x.shape[-1] != self.grid:                               # other image sizes: pool to the grid
             x = F.adaptive_avg_pool2d(x, self.grid)
         return self.proj(x.flatten(2).transpose(1, 2))             # (B, Nv, d)
@@ -351,6 +404,7 @@ class Block(nn.Module):
     def __init__(self, d, n_head):
         super().__init__()
         self.n_head = n_head
+        self.keep_attn, self.attn = False, None   # keep_attn: store the attention weights (for eval's figure)
         self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
         self.qkv, self.out = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
@@ -361,7 +415,11 @@ class Block(nn.Module):
         q, k, v = (t.view(B, T, self.n_head, d // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
         if kv is not None:
             k, v = torch.cat([kv[0], k], 2), torch.cat([kv[1], v], 2)           # (B, nh, T_past + T, hs)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if self.keep_attn:   # the same attention, written out, to keep its weights (B, nh, T, T_all)
+            self.attn = (q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])).masked_fill(~mask, float("-inf")).softmax(-1)
+            y = self.attn @ v
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         x = x + self.out(y.transpose(1, 2).reshape(B, T, d))
         x = x + self.mlp(self.ln2(x))
         return x, (k, v)
@@ -376,7 +434,6 @@ class LaRAVLA(nn.Module):
         d = cfg.d_model
         self.vision = VisionEncoder(cfg)
         self.vision_ema = VisionEncoder(cfg)            # target encoder for L_vis: EMA only, never gradients
-        self.vision_ema.load_state_dict(self.vision.state_dict())
         self.vision_ema.requires_grad_(False)
         self.state_proj = nn.Linear(cfg.state_dim, d)
         self.tok_emb = nn.Embedding(cfg.vocab_size, d)
@@ -386,6 +443,11 @@ class LaRAVLA(nn.Module):
         self.lm_head = nn.Linear(d, cfg.vocab_size, bias=False)
         self.lm_head.weight = self.tok_emb.weight       # weight tying, as in GPT-2 / nanoGPT
         self.apply(self._init)
+        if cfg.film:   # unit-scale word vectors into the GRU, and FiLM heads at zero (gamma = 1, beta = 0 at the start)
+            nn.init.normal_(self.vision.film.emb.weight, std=1.0)
+            for h in self.vision.film.heads:
+                nn.init.zeros_(h.weight)
+        self.vision_ema.load_state_dict(self.vision.state_dict())   # after the init: the target starts equal
 
     @staticmethod
     def _init(m):
@@ -395,9 +457,9 @@ class LaRAVLA(nn.Module):
                 nn.init.zeros_(m.bias)
 
     @torch.no_grad()
-    def img_next_targets(self, image_next):
+    def img_next_targets(self, image_next, instr=None):
         """z_{t+1}: the EMA encoder's tokens of the future frame pooled to the n_img_next grid, (B, 16, d)."""
-        z = self.vision_ema(image_next)                                  # (B, Nv, d)
+        z = self.vision_ema(image_next, instr)                           # (B, Nv, d)
         g, n = self.vision_ema.grid, int(math.isqrt(self.cfg.n_img_next))
         if g != n:
             z = F.adaptive_avg_pool2d(z.transpose(1, 2).unflatten(2, (g, g)), n).flatten(2).transpose(1, 2)
@@ -412,9 +474,10 @@ class LaRAVLA(nn.Module):
         types[:, -1] = STATE
         return types
 
-    def prefix(self, image, state):
-        """The Nv image tokens and the state token: (B, Nv + 1, d) embeddings and their types."""
-        x = torch.cat([self.vision(image), self.state_proj(state)[:, None]], 1)
+    def prefix(self, image, state, instr=None):
+        """The Nv image tokens and the state token: (B, Nv + 1, d) embeddings and their types.
+        state: the normalised (B, 4) [x, y, z, opening]; only its VLM_STATE columns enter the VLM."""
+        x = torch.cat([self.vision(image, instr), self.state_proj(state[:, list(VLM_STATE)])[:, None]], 1)
         return x, self.prefix_types(image.shape[0], x.device)
 
     def positions(self, types):
@@ -443,7 +506,7 @@ class LaRAVLA(nn.Module):
         KV cache of the earlier ones (gradients flow through the cache); without it every pass recomputes the
         whole prefix, as Coconut's reference code does. Both give the same numbers.
         """
-        pre_x, pre_types = self.prefix(batch["image"], batch["state"])
+        pre_x, pre_types = self.prefix(batch["image"], batch["state"], batch["instr"])
         types = torch.cat([pre_types, batch["types"]], 1)                  # (B, T)
         pos = self.positions(types)
         x = torch.cat([pre_x, self.tok_emb(batch["tokens"])], 1) + self.pos_emb(pos)   # (B, T, d)
@@ -484,8 +547,13 @@ def next_token_loss(model, h_text, tokens, mask):
     return F.cross_entropy(logits, tokens[:, 1:][tgt_mask])
 
 
+COT_PARTS = ("subtask", "bbox", "reasoning")   # role ids 1, 2, 3 in a batch (data.SequenceDataset)
+
+
 def vlm_losses(model, batch, use_cache=True):
-    """L_cot, L_vis, L_act_dis for one batch (the stage scripts weight them)."""
+    """L_cot, L_vis, L_act_dis for one batch (the stage scripts weight them), and, for the logs only, L_cot of each
+    CoT part still explicit (L_subtask, L_bbox, L_reasoning: which part the model finds hard, and which uses the
+    image; see eval.image_reliance)."""
     h, types = model(batch, use_cache=use_cache)
     n_pre = model.cfg.n_vis + 1
     h_text = h[:, n_pre:]                                            # (B, L, d)
@@ -493,11 +561,16 @@ def vlm_losses(model, batch, use_cache=True):
         "L_cot": next_token_loss(model, h_text, batch["tokens"], batch["cot_mask"]),
         "L_act_dis": next_token_loss(model, h_text, batch["tokens"], batch["act_mask"]),
     }
+    with torch.no_grad():
+        for j, name in enumerate(COT_PARTS, 1):
+            part = batch["cot_mask"] & (batch["role"] == j)
+            if part[:, 1:].any():
+                out[f"L_{name}"] = next_token_loss(model, h_text, batch["tokens"], part)
     is_next = types == IMG_NEXT
     if is_next.any():
         B = h.shape[0]
         z_hat = h[is_next].view(B, model.cfg.n_img_next, -1)          # (B, 16, d) predicted visual latents
-        z = model.img_next_targets(batch["image_next"])               # (B, 16, d) EMA targets z_{t+1}
+        z = model.img_next_targets(batch["image_next"], batch["instr"])  # (B, 16, d) EMA targets z_{t+1}
         out["L_vis"] = F.l1_loss(z_hat, z)
     else:
         out["L_vis"] = h.sum() * 0.0
@@ -614,12 +687,14 @@ def euler_sample(velocity, noise, steps):
 class Generator:
     """Incremental decoding of one policy query with a KV cache: each feed() is one pass over its new positions."""
 
-    def __init__(self, model, image, state, prompt_ids):
-        """The first pass: image tokens, state token and the prompt [BOS] instruction " @ " (and what follows it)."""
+    def __init__(self, model, image, state, prompt_ids, n_instr=None):
+        """The first pass: image tokens, state token and the prompt [BOS] instruction " @ " (and what follows it).
+        The first n_instr prompt ids (default all) are the instruction that the FiLM encoder reads, as in training
+        (data.collate's "instr")."""
         self.model, self.cache, self.hidden = model, None, []
-        x, pre_types = model.prefix(image, state)
-        self.types = pre_types[:, :0]
         ids = torch.tensor([list(prompt_ids)], dtype=torch.long, device=image.device)
+        x, pre_types = model.prefix(image, state, ids[:, :n_instr])
+        self.types = pre_types[:, :0]
         self._run(torch.cat([x, model.tok_emb(ids)], 1), torch.cat([pre_types, torch.full_like(ids, TEXT)], 1))
 
     def _run(self, x_emb, types_new):
@@ -673,7 +748,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
         nxt_ids, nxt_types = nxt_ids + act_text, nxt_types + [TEXT] * len(act_text)
     cot = []
     if mode == "latent":
-        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id])
+        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id], n_instr=len(prompt_ids))
         g.think(n_think - 1)
         g.feed([tok.think_id, tok.end_think_id] + nxt_ids, [THINK, TEXT] + nxt_types, latent_first=True)
     else:

@@ -94,6 +94,8 @@ class Args(TrainArgs):
     """attention heads"""
     n_vis: int = 16
     """visual tokens per image, a square grid (16 = 4x4, 64 = 8x8)"""
+    film: bool = True
+    """condition the conv net on the instruction (FiLM); --no-film: late fusion in the transformer only (ablation)"""
 
 
 QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5)
@@ -237,6 +239,40 @@ def data_config(args):
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# The shortcut check: does the model look at its image?
+# ----------------------------------------------------------------------------------------------------------------
+def shuffle_images(batch, seed=0):
+    """The batch with its images (current and future) given to other samples: a permutation without fixed points."""
+    n = batch["image"].shape[0]
+    perm = (torch.arange(n) + 1 + torch.randint(0, max(n - 1, 1), (1,), generator=torch.Generator().manual_seed(seed))) % n
+    return {**batch, "image": batch["image"][perm], "image_next": batch["image_next"][perm]}
+
+
+@torch.no_grad()
+def image_reliance(ck, dataset, n=128, seed=0):
+    """Does the model look at the image? Its Stage I losses on n samples with their own images and with the images
+    shuffled across the batch (instruction, state and CoT text kept): L_cot, each CoT part's share (L_subtask, L_bbox,
+    L_reasoning) and L_act_dis. Equal numbers mean the image is ignored; a loss that rises with shuffled images is one
+    the image answers. ck: a checkpoint path or dict, or a (model, tok, fast, data_config) tuple (Stage I's log);
+    dataset: a path or a loaded dataset."""
+    if isinstance(ck, tuple):
+        model, tok, fast, dcfg = ck
+    else:
+        ck = load_checkpoint(ck) if isinstance(ck, str) else ck
+        model, (tok, fast), dcfg = build_model(ck), load_tokenizers(ck), ck["data_config"]
+    was_training = model.training
+    model.eval()
+    d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
+    ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"])
+    b = ds.batch(np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False))
+    b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
+    own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))
+    model.train(was_training)
+    return {k: {"own": own[k].item(), "shuffled": shuf[k].item()}
+            for k in ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if k in own}
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Stage I
 # ----------------------------------------------------------------------------------------------------------------
 def stage1_mode(args):
@@ -258,7 +294,8 @@ def main(argv=None):
     else:
         tok, fast = data.build_tokenizers(args.data, horizon=args.horizon)
         model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=args.d_model, n_layer=args.n_layer,
-                                    n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v)).to(device)
+                                    n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
+                                    film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start)
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
@@ -283,6 +320,11 @@ def main(argv=None):
                     data_config=data_config(args), args=asdict(args), **data_parts(tok, fast),
                     step=args.steps, metrics=progress.last, optimizer=opt.state_dict())
     print(f"stage1: saved {ckpt_path} at step {args.steps}")
+    reliance = image_reliance((model, tok, fast, data_config(args)), dataset.data, n=64 if args.quick else 128)
+    print("stage1: image reliance (loss with own images -> with images shuffled across the batch): " +
+          ", ".join(f"{k} {v['own']:.3f} -> {v['shuffled']:.3f}" for k, v in reliance.items()))
+    with open(os.path.join(args.out, "metrics.jsonl"), "a") as f:
+        f.write(json.dumps({"step": args.steps, "image_reliance": reliance}) + "\n")
     return progress.last
 
 

@@ -7,7 +7,7 @@ import pytest
 
 import data
 import sim
-from model import ACT, IMG_NEXT, PAD, TEXT, THINK
+from model import ACT, IMG_NEXT, N_LOC, PAD, TEXT, THINK, loc_value
 
 @pytest.fixture(scope="module")
 def files(sim_dataset, tmp_path_factory):
@@ -112,7 +112,7 @@ def test_subtask_sentences_name_the_object_and_the_container(long):
                                          "retreat": f"retreat from the {cont}"}[kind] + "."
 
 
-def test_bbox_is_the_manipulated_object_normalised_with_4_decimals(long):
+def test_bbox_is_the_manipulated_object_in_location_words(long):
     env = sim.PickPlaceEnv("long")
     env.reset(seed=0)    # the camera is fixed, so any episode's projection maps the stored positions
     T = len(long["segment"])
@@ -120,8 +120,9 @@ def test_bbox_is_the_manipulated_object_normalised_with_4_decimals(long):
     box = long["bbox"]
     assert ((box[:, :2] <= centre) & (centre <= box[:, 2:])).all()
     for text, b in zip(long["cot_bbox"], box):
-        assert re.fullmatch(r"BBox: \[(\d\.\d{4}) (\d\.\d{4}) (\d\.\d{4}) (\d\.\d{4})\]\.", text)
-        assert np.allclose([float(v) for v in text[7:-2].split()], b, atol=5e-5)
+        words = re.fullmatch(r"BBox: \[(<loc\d+>)(<loc\d+>)(<loc\d+>)(<loc\d+>)\]\.", text).groups()
+        # each coordinate's bin (1/64 of the image) holds it: the bin centre is within half a bin
+        assert np.allclose([loc_value(w) for w in words], np.clip(b, 0, 1 - 1e-9), atol=0.5 / N_LOC + 1e-6)
 
 
 def test_direction_words_follow_the_world_frame():
@@ -171,7 +172,7 @@ def test_motion_reasoning_on_a_hand_made_trajectory():
     assert r[18] == ("Reasoning: globally the gripper should progress upper, locally it is moving upper; "
                      "the gripper is open.")
     assert ann["cot_subtask"][9] == "Subtask: carry the red cube toward the blue bowl."
-    assert ann["cot_bbox"][0] == "BBox: [0.1000 0.2000 0.3000 0.4000]."
+    assert ann["cot_bbox"][0] == "BBox: [<loc6><loc12><loc19><loc25>]."      # 64 bins: 6.4, 12.8, 19.2, 25.6
 
 
 # ---- tokenizers on the data ----------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ def synthetic_batch(B=2, n_think=3, seed=0):
         "image": torch.randint(0, 256, (B, 32, 32, 3), generator=g).to(torch.uint8),
         "image_next": torch.randint(0, 256, (B, 32, 32, 3), generator=g).to(torch.uint8),
         "state": torch.rand(B, 4, generator=g),
+        "instr": tokens[:, :5], "role": torch.zeros_like(tokens),
     }
 
 
@@ -131,7 +132,7 @@ def test_losses_are_finite_and_ema_target_gets_no_gradient():
     sum(out.values()).backward()
     assert all(p.grad is None for p in model.vision_ema.parameters())
     assert all(not p.requires_grad for p in model.vision_ema.parameters())
-    assert model.vision.conv[0].weight.grad is not None
+    assert model.vision.convs[0].weight.grad is not None
 
 
 def test_ema_update_matches_formula_and_tau_one_is_identity():
@@ -194,12 +195,44 @@ def test_kv_cached_generation_matches_the_training_forward():
     rest = [think, eot] + [nxt] * N_NEXT
     types = [TEXT] * 5 + [THINK] * 3 + [TEXT] + [IMG_NEXT] * N_NEXT
     batch = {"tokens": torch.tensor([prompt + [sot, think, think] + rest]), "types": torch.tensor([types]),
-             "image": torch.randint(0, 256, (1, 32, 32, 3), dtype=torch.uint8), "state": torch.rand(1, 4)}
+             "image": torch.randint(0, 256, (1, 32, 32, 3), dtype=torch.uint8), "state": torch.rand(1, 4),
+             "instr": torch.tensor([prompt])}
     with torch.no_grad():
         h_train, _ = model(batch)
-        g = Generator(model, batch["image"], batch["state"], prompt + [sot])
+        g = Generator(model, batch["image"], batch["state"], prompt + [sot], n_instr=len(prompt))
         g.think(2)
         g.feed(rest, [THINK, TEXT] + [IMG_NEXT] * N_NEXT, latent_first=True)
         h_gen, pad = g.condition()
     assert h_gen.shape == h_train.shape and not pad.any()
     assert torch.allclose(h_gen, h_train, atol=1e-5)
+
+
+def test_vlm_reads_no_end_effector_xy():
+    """The shortcut of issue 9: the expert heads straight for its target, so x, y in the VLM would tell the answer.
+    Changing the state's x, y must change no hidden state; changing z or the gripper opening must."""
+    model, batch = tiny_model(), synthetic_batch(B=2, n_think=3)
+    with torch.no_grad():
+        h0, _ = model(batch)
+        moved = {**batch, "state": batch["state"].clone()}
+        moved["state"][:, :2] = torch.tensor([[-1.0, 1.0], [1.0, -1.0]])
+        h1, _ = model(moved)
+        lifted = {**batch, "state": batch["state"].clone()}
+        lifted["state"][:, 2:] = -batch["state"][:, 2:]
+        h2, _ = model(lifted)
+    assert torch.equal(h0, h1), "the VLM's output depends on the end effector's x, y"
+    assert not torch.allclose(h0, h2), "the VLM ignores z and the gripper opening"
+
+
+def test_film_makes_the_visual_tokens_depend_on_the_instruction_in_order():
+    """FiLM starts as the identity (zero heads), and once trained the same image gives different visual tokens for
+    'red ... blue' and 'blue ... red' (the GRU reads word order)."""
+    model = tiny_model()
+    image = torch.randint(0, 256, (1, 32, 32, 3), dtype=torch.uint8)
+    a, b = torch.tensor([[1, 9, 10, 11, 12]]), torch.tensor([[1, 11, 10, 9, 12]])    # the same words, swapped
+    with torch.no_grad():
+        assert torch.equal(model.vision(image, a), model.vision(image, b))        # identity at init
+        for h in model.vision.film.heads:
+            h.weight.normal_(0, 0.5)
+        assert not torch.allclose(model.vision(image, a), model.vision(image, b), atol=1e-4)
+        padded = torch.cat([a, torch.zeros(1, 3, dtype=torch.long)], 1)           # right padding is ignored
+        assert torch.allclose(model.vision(image, a), model.vision(image, padded), atol=1e-6)

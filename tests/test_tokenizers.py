@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from model import SPECIALS, FastTokenizer, TextTokenizer
+from model import LOC_WORDS, SPECIALS, FastTokenizer, TextTokenizer, loc_value, loc_word
 
 SENTENCES = [
     "Put the red cube in the blue bowl. @ ",
     "Subtask: carry the red cube toward the blue bowl.",
-    " BBox: [0.5664 0.5898 0.6953 0.6641].",
+    " BBox: [<loc36><loc37><loc44><loc42>].",
     " Reasoning: globally the gripper should progress forward-left and lower, locally it is moving backward-right;"
     " the gripper is closing.",
 ]
@@ -49,8 +49,17 @@ def test_text_round_trip_is_exact_on_seen_and_unseen_text():
 
 def test_digits_are_split_so_numbers_add_no_vocabulary():
     tok = fitted_text()
-    assert not any(any(c.isdigit() for c in w) and len(w.strip()) > 1 for w in tok.vocab)
+    assert not any(any(c.isdigit() for c in w) and len(w.strip()) > 1 for w in tok.vocab if w not in LOC_WORDS)
     assert len(tok.encode("0.5664")) == 6
+
+
+def test_a_bbox_coordinate_is_one_location_word_whose_bin_holds_it():
+    tok = TextTokenizer()                      # the 64 location words are in every vocabulary, fitted or not
+    ids = tok.encode(" BBox: [<loc0><loc17><loc40><loc63>].")
+    assert [tok.vocab[i] for i in ids[-6:-2]] == ["<loc0>", "<loc17>", "<loc40>", "<loc63>"]
+    for v in np.linspace(0, 1, 257):
+        assert abs(loc_value(loc_word(v)) - min(v, 1 - 1e-9)) <= 0.5 / len(LOC_WORDS) + 1e-9
+    assert loc_word(-0.1) == "<loc0>" and loc_word(1.3) == "<loc63>"
 
 
 def test_seen_words_are_single_tokens_with_their_leading_space():
