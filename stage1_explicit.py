@@ -12,9 +12,10 @@ L_vis is the L1 distance to the EMA target encoder's latents of the future frame
     python data.py --suite single --episodes 200 --out data/single.npz   # once
     python stage1_explicit.py                  # writes runs/stage1/ckpt.pt and runs/stage1/metrics.jsonl
     python stage1_explicit.py --quick          # a smoke run in seconds
+    torchrun --standalone --nproc_per_node 2 stage1_explicit.py   # 2 processes (DDP), the same global batch
 
 This file also holds the training loop that Stages II and III import (config parsing, the schedule, progress
-lines, metrics, checkpoints), so the three stages share one copy of it.
+lines, metrics, checkpoints, and DDP under torchrun), so the three stages share one copy of it.
 """
 import ast
 import argparse
@@ -29,6 +30,9 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 import data
 from model import (LaRAVLA, ModelConfig, build_model, count_params, load_checkpoint, load_tokenizers, save_checkpoint,
@@ -67,7 +71,7 @@ class Args(TrainArgs):
     steps: int = 3000
     """optimizer steps (the paper: 5k on LIBERO with a 2B VLM; scaled to two CPU cores)"""
     batch_size: int = 16
-    """samples per step (the paper: 12)"""
+    """samples per step, summed over the torchrun processes (the paper: 12)"""
     lr: float = 2e-3
     """peak learning rate (the paper's 1e-5 is for fine-tuning a pretrained VLM; this one trains from scratch)"""
     w_vis: float = 0.1
@@ -134,16 +138,57 @@ def parse_config(cls, argv=None, quick=None):
 # The shared loop pieces
 # ----------------------------------------------------------------------------------------------------------------
 def setup(args):
-    """Seeds, threads and the device; returns the torch device."""
+    """Seeds, threads, the device and, under torchrun, the process group; returns the torch device."""
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if args.batch_size % world:
+        raise SystemExit(f"--batch-size {args.batch_size} is the global batch, split over {world} processes: "
+                         f"use a multiple of {world}")
     random.seed(args.seed)
     np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    # torch's seed differs per rank (different flow-matching noise in Stage III); the initial weights still agree,
+    # because DDP copies rank 0's weights to every rank when train_steps wraps the model (as in nanoGPT)
+    torch.manual_seed(args.seed + int(os.environ.get("RANK", 0)))
     torch.set_num_threads(args.threads)
-    if args.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda asked for, but torch sees no CUDA device: use --device cpu")
-    return torch.device(args.device)
+    if args.device == "auto":
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(args.device)
+    if "RANK" in os.environ:   # started by torchrun, which sets RANK, LOCAL_RANK and WORLD_SIZE
+        if device.type == "cuda":
+            device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))   # one GPU per process
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        if rank() > 0:
+            sys.stdout = open(os.devnull, "w")   # every rank runs the whole script: rank 0's lines are enough
+        print(f"torchrun: {world} processes, backend {dist.get_backend()}, global batch {args.batch_size} = "
+              f"{world} x {args.batch_size // world} per process")
+    return device
+
+
+def rank():
+    return dist.get_rank() if dist.is_initialized() else 0
+
+
+def world_size():
+    return dist.get_world_size() if dist.is_initialized() else 1
+
+
+def mean_over_ranks(values):
+    """{name: float} averaged over the processes, so rank 0 logs the mean over the global batch."""
+    if world_size() == 1:
+        return values
+    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+    t = torch.tensor(list(values.values()), dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return dict(zip(values, (t / world_size()).tolist()))
+
+
+def cleanup():
+    """End of a torchrun run: leave the process group (nothing to do in a single process)."""
+    if dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def cosine_lr(step, total, warmup):
@@ -165,15 +210,19 @@ def to_device(batch, device):
 
 
 class Sampler:
-    """Random batches of a data.SequenceDataset from a seeded generator (the same seed gives the same batches)."""
+    """Random batches of a data.SequenceDataset from a seeded generator (the same seed gives the same batches).
+
+    batch_size is the global batch: under torchrun every rank draws the same indices and keeps its own slice of
+    batch_size / world_size of them, so N processes together see the samples one process would."""
 
     def __init__(self, dataset, batch_size, seed):
         self.dataset, self.batch_size = dataset, batch_size
         self.rng = np.random.default_rng(seed)
 
     def __call__(self):
-        idx = self.rng.integers(0, len(self.dataset), self.batch_size)
-        return self.dataset.batch(idx)
+        idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
+        n = self.batch_size // world_size()
+        return self.dataset.batch(idx[rank() * n:(rank() + 1) * n])
 
 
 class Progress:
@@ -183,7 +232,7 @@ class Progress:
         os.makedirs(out_dir, exist_ok=True)
         self.path, self.total, self.every, self.name = os.path.join(out_dir, "metrics.jsonl"), total, every, name
         self.sums, self.n, self.t0, self.last = {}, 0, time.time(), {}
-        if start == 0 and os.path.exists(self.path):
+        if start == 0 and os.path.exists(self.path) and rank() == 0:
             os.remove(self.path)  # a fresh run starts a fresh log; a resumed one appends
 
     def log(self, step, terms, **extra):
@@ -193,19 +242,46 @@ class Progress:
         if (step + 1) % self.every and step + 1 != self.total:
             return
         ms = 1000 * (time.time() - self.t0) / self.n
-        self.last = {k: v / self.n for k, v in self.sums.items()}
+        self.last = mean_over_ranks({k: v / self.n for k, v in self.sums.items()})   # every rank must get here
         left = ms * (self.total - step - 1) / 1000
         terms_s = ", ".join(f"{k} {v:.4f}" for k, v in self.last.items())
         print(f"{self.name}step {step + 1}/{self.total}: {terms_s}, {ms:.0f} ms/step, "
               f"{int(left // 60)}m{int(left % 60):02d}s left", flush=True)
-        with open(self.path, "a") as f:
-            f.write(json.dumps({"step": step + 1, **self.last, "ms_per_step": ms, **extra}) + "\n")
+        if rank() == 0:
+            with open(self.path, "a") as f:
+                f.write(json.dumps({"step": step + 1, **self.last, "ms_per_step": ms, "world_size": world_size(),
+                                    **extra}) + "\n")
         self.sums, self.n, self.t0 = {}, 0, time.time()
 
 
-def train_steps(opt, loss_fn, params, n_steps, args, progress, start=0, offset=0, after_step=None):
-    """The inner loop shared by the stages: loss_fn(step) -> (loss, {term: value}); AdamW, cosine, clipping.
-    `offset` shifts the printed/logged step (a sub-stage inside a longer stage)."""
+class LossModule(nn.Module):
+    """The stage's loss_fn as the forward of a module that owns the networks it trains. DDP averages the gradients
+    of the parameters a forward uses, and vlm_losses / flow_matching_loss reach past model.forward (lm_head, the
+    EMA targets, the DiT), so the whole loss, not model.forward, has to run inside the DDP forward."""
+
+    def __init__(self, modules, loss_fn):
+        super().__init__()
+        self.nets, self.loss_fn = nn.ModuleList(modules), loss_fn
+
+    def forward(self, step):
+        return self.loss_fn(step)
+
+
+def distributed(loss_fn, modules):
+    """Under torchrun: loss_fn wrapped in DDP, which copies rank 0's weights (EMA and frozen ones too) to every
+    rank now and averages the gradients over the ranks in each backward. In a single process: loss_fn itself."""
+    if world_size() == 1:
+        return loss_fn
+    device_ids = [torch.cuda.current_device()] if dist.get_backend() == "nccl" else None
+    return DDP(LossModule(modules, loss_fn), device_ids=device_ids)
+
+
+def train_steps(opt, loss_fn, modules, n_steps, args, progress, start=0, offset=0, after_step=None):
+    """The inner loop shared by the stages: loss_fn(step) -> (loss, {term: value}) trains `modules` (a list of
+    nn.Module); AdamW, cosine, clipping. `offset` shifts the printed/logged step (a sub-stage inside a longer stage).
+    after_step (the EMA update) runs on every rank from the same synchronized weights, so it agrees too."""
+    params = [p for g in opt.param_groups for p in g["params"]]
+    loss_fn = distributed(loss_fn, modules)
     progress.t0 = time.time()   # time per step excludes the set-up before the loop
     for step in range(start, n_steps):
         mult = cosine_lr(step, n_steps, args.warmup)
@@ -219,6 +295,14 @@ def train_steps(opt, loss_fn, params, n_steps, args, progress, start=0, offset=0
         if after_step is not None:
             after_step(step)
         progress.log(offset + step, terms, lr=opt.param_groups[0]["lr"])
+    if os.environ.get("LARA_DUMP_RANKS"):   # tests only: every rank saves its weights to check that they agree
+        torch.save([m.state_dict() for m in modules], os.path.join(os.environ["LARA_DUMP_RANKS"], f"rank{rank()}.pt"))
+
+
+def save_on_rank0(path, stage, **parts):
+    """model.save_checkpoint (a temporary file, then a rename) by rank 0 alone: every rank holds the same weights."""
+    if rank() == 0:
+        save_checkpoint(path, stage, **parts)
 
 
 def build_dataset(path, mode, tok, fast, dcfg):
@@ -278,13 +362,14 @@ def main(argv=None):
 
     progress = Progress(args.out, args.steps, args.log_every, start, "stage1 ")
     model.train()
-    train_steps(opt, loss_fn, params, args.steps, args, progress, start=start, after_step=after_step)
-    save_checkpoint(ckpt_path, "stage1", model=model.state_dict(), model_config=asdict(model.cfg),
-                    data_config=data_config(args), args=asdict(args), **data_parts(tok, fast),
-                    step=args.steps, metrics=progress.last, optimizer=opt.state_dict())
+    train_steps(opt, loss_fn, [model], args.steps, args, progress, start=start, after_step=after_step)
+    save_on_rank0(ckpt_path, "stage1", model=model.state_dict(), model_config=asdict(model.cfg),
+                  data_config=data_config(args), args=asdict(args), **data_parts(tok, fast),
+                  step=args.steps, metrics=progress.last, optimizer=opt.state_dict())
     print(f"stage1: saved {ckpt_path} at step {args.steps}")
     return progress.last
 
 
 if __name__ == "__main__":
     main()
+    cleanup()

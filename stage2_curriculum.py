@@ -19,9 +19,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from model import build_model, load_checkpoint, load_tokenizers, save_checkpoint, vlm_losses
-from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, data_parts, make_optimizer, parse_config, setup,
-                             to_device, train_steps)
+from model import build_model, load_checkpoint, load_tokenizers, vlm_losses
+from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
+                             parse_config, save_on_rank0, setup, to_device, train_steps)
 
 
 @dataclass
@@ -33,7 +33,7 @@ class Args(TrainArgs):
     steps_per_substage: int = 500
     """steps of each of the three sub-stages (the paper: 2k/2k/2k on LIBERO)"""
     batch_size: int = 16
-    """samples per step (the paper: 16)"""
+    """samples per step, summed over the torchrun processes (the paper: 16)"""
     lr: float = 1e-3
     """peak learning rate of each sub-stage (each restarts the cosine schedule with a fresh AdamW)"""
     w_vis: float = 0.2
@@ -96,15 +96,16 @@ def main(argv=None):
             if (step + 1) % args.ema_every == 0:
                 model.update_ema(None if args.ema else 0.0)   # None: the model's tau_v
 
-        train_steps(opt, loss_fn, params, args.steps_per_substage, args, progress, offset=offset,
+        train_steps(opt, loss_fn, [model], args.steps_per_substage, args, progress, offset=offset,
                     after_step=after_step)
-        save_checkpoint(ckpt_path, "stage2", model=model.state_dict(), model_config=asdict(model.cfg),
-                        data_config=dcfg, args=asdict(args), **data_parts(tok, fast),
-                        stage1_args=ck.get("stage1_args", ck["args"]), substage=k,
-                        step=k * args.steps_per_substage, metrics=progress.last)
+        save_on_rank0(ckpt_path, "stage2", model=model.state_dict(), model_config=asdict(model.cfg),
+                      data_config=dcfg, args=asdict(args), **data_parts(tok, fast),
+                      stage1_args=ck.get("stage1_args", ck["args"]), substage=k,
+                      step=k * args.steps_per_substage, metrics=progress.last)
         print(f"stage2: saved {ckpt_path} after sub-stage {k} (step {k * args.steps_per_substage})")
     return progress.last
 
 
 if __name__ == "__main__":
     main()
+    cleanup()

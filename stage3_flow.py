@@ -20,9 +20,9 @@ import os
 from dataclasses import asdict, dataclass
 
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
-                   load_tokenizers, save_checkpoint)
-from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, data_parts, make_optimizer, parse_config, setup,
-                             to_device, train_steps)
+                   load_tokenizers)
+from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
+                             parse_config, save_on_rank0, setup, to_device, train_steps)
 
 
 @dataclass
@@ -36,7 +36,7 @@ class Args(TrainArgs):
     steps: int = 2000
     """optimizer steps (the paper: 40k on LIBERO)"""
     batch_size: int = 16
-    """samples per step (the paper: 16)"""
+    """samples per step, summed over the torchrun processes (the paper: 16)"""
     lr: float = 2e-4
     """peak learning rate of the VLM group (the DiT group gets dit_lr_mult times this)"""
     dit_lr_mult: float = 10.0
@@ -117,14 +117,15 @@ def main(argv=None):
     progress = Progress(args.out, args.steps, args.log_every, start, "stage3 ")
     model.train(not args.freeze_vlm)
     dit.train()
-    train_steps(opt, loss_fn, list(dit.parameters()) + vlm_params, args.steps, args, progress, start=start)
-    save_checkpoint(ckpt_path, "stage3", model=model.state_dict(), model_config=asdict(model.cfg),
-                    dit=dit.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
-                    data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
-                    metrics=progress.last, optimizer=opt.state_dict())
+    train_steps(opt, loss_fn, [model, dit], args.steps, args, progress, start=start)   # frozen VLM: DDP skips it
+    save_on_rank0(ckpt_path, "stage3", model=model.state_dict(), model_config=asdict(model.cfg),
+                  dit=dit.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
+                  data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
+                  metrics=progress.last, optimizer=opt.state_dict())
     print(f"stage3: saved {ckpt_path} at step {args.steps}")
     return progress.last
 
 
 if __name__ == "__main__":
     main()
+    cleanup()
