@@ -70,7 +70,7 @@ def record_episode(env, seed, noise=0.0):
     task, expert = info["task"], sim.ScriptedExpert(env, seed=seed)
     rng = np.random.default_rng([seed, 7])
     rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
-                           "object_bboxes")}
+                           "object_bboxes", "container_bbox")}
     for _ in range(env.max_steps):
         a = expert.act(obs)
         rec["images"].append(obs["image"])
@@ -81,6 +81,7 @@ def record_episode(env, seed, noise=0.0):
         rec["object_pos"].append([env.body_pos(n) for n in task.targets])
         rec["container_pos"].append(env.body_pos(task.container))
         rec["object_bboxes"].append([env.bbox(n) for n in task.targets])
+        rec["container_bbox"].append(env.bbox(task.container))
         executed = a.copy()
         if noise > 0:
             executed[:3] = np.clip(a[:3] + rng.normal(0, noise, 3), -1, 1)
@@ -89,7 +90,8 @@ def record_episode(env, seed, noise=0.0):
             break
     if not info["success"]:
         return None
-    ep = {k: np.asarray(v, np.float32 if k in ("object_pos", "container_pos", "object_bboxes") else None)
+    ep = {k: np.asarray(v, np.float32 if k in ("object_pos", "container_pos", "object_bboxes", "container_bbox")
+                        else None)
           for k, v in rec.items()}
     ep["task"], ep["seed"] = task, seed
     return ep
@@ -260,7 +262,7 @@ def annotate_episode(ep):
 # 3. The dataset file: one .npz, plain arrays only (np.load(..., allow_pickle=False))
 # ----------------------------------------------------------------------------------------------------------------
 PER_STEP = ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos", "object_bboxes",
-            "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox", "cot_reasoning")
+            "container_bbox", "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox", "cot_reasoning")
 PER_EPISODE = ("seeds", "instructions", "target_names", "container_names")
 
 
@@ -365,6 +367,58 @@ def part_texts(d):
     return [d["cot_subtask"], np.char.add(" ", d["cot_bbox"]), np.char.add(" ", d["cot_reasoning"])]
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# Grounding questions on fresh scenes (co-training, as VLAs co-train on VQA)
+# ----------------------------------------------------------------------------------------------------------------
+QUESTIONS = ("where is the {}", "find the {}")
+QA_SEED_START = 500_000     # fresh grounding scenes: training seeds, far from the demos' and below the evaluation's
+THING_NAMES = [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES] + \
+              [f"{c} {k}" for c in sim.CONTAINER_COLOURS for k in sim.KINDS]
+
+
+class GroundingQuestions:
+    """Batches of "where is the {thing} @ BBox: [...]." about every object and container of fresh scenes, the
+    distractors included, with the gripper put at a random place first. The expert never heads for what these ask
+    about, so nothing but the named thing's pixels can answer them: they break the gripper-follows-target
+    correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice."""
+
+    def __init__(self, tok, seed=0, horizon=HORIZON):
+        self.tok, self.horizon = tok, horizon
+        self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
+        self.rng = np.random.default_rng([seed, 11])
+        self.next_seed = QA_SEED_START + 1000 * seed
+
+    def scene(self, n_questions):
+        """One fresh scene and up to n_questions samples about different things in it."""
+        env = self.envs["single" if self.rng.random() < 0.5 else "long"]
+        assert self.next_seed < EVAL_SEED_START
+        _, info = env.reset(seed=self.next_seed)
+        self.next_seed += 1
+        env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
+        sim.mujoco.mj_forward(env.model, env.data)
+        image, names = env.render(), info["task"].names
+        state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
+        out = []
+        for name in self.rng.permutation(list(names))[:n_questions]:
+            question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(names[name])
+            box = env.bbox(name)
+            ids = self.tok.encode(bbox_text(box)) + [self.tok.eos_id]
+            n = len(ids)
+            out.append({"prefix": prompt_ids(self.tok, question), "tokens": ids, "types": [TEXT] * n,
+                        "cot_mask": [True] * n, "act_mask": [False] * n, "role": [2] * n, "image": image,
+                        "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
+                        # the grounding head's maps: the asked thing in the first, nothing in the container's
+                        "boxes": np.stack([box, np.zeros(4)]).astype(np.float32)})
+        return out
+
+    def batch(self, n, per_scene=4):
+        """n questions, per_scene of them about each scene (a scene costs about 8 ms to set up and render)."""
+        samples = []
+        while len(samples) < n:
+            samples += self.scene(min(per_scene, n - len(samples)))
+        return collate(samples, self.tok.pad_id)
+
+
 def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256):
     """(TextTokenizer, FastTokenizer) fitted on a training dataset (a path or load_dataset's dict)."""
     d = load_dataset(dataset) if isinstance(dataset, str) else dataset
@@ -372,6 +426,7 @@ def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256):
     chunks = action_chunks(d["actions"], d["episode_starts"], horizon)
     fast = FastTokenizer(scale=scale, max_vocab=max_vocab).fit(chunks)
     texts = [prompt_text(s) for s in d["instructions"]] + [ACTION_TEXT]
+    texts += [prompt_text(q.format(n)) for q in QUESTIONS for n in THING_NAMES]   # the grounding questions
     texts += [s for part in part_texts(d) for s in np.unique(part)]
     return TextTokenizer(n_action=fast.vocab_size).fit(texts), fast
 
@@ -411,9 +466,11 @@ class SequenceDataset:
         self.img_next = (mode != "nocot") if img_next is None else bool(img_next)
         self.actions = (mode != "stage3") if actions is None else bool(actions)
         self.data, self.images = d, d["images"]
+        self.bbox, self.container_bbox = d["bbox"], d["container_bbox"]   # what the grounding head must find
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
         self.episode = d["episode"]
+        self.t_in_episode = (np.arange(len(self.episode)) - d["episode_starts"][self.episode])[self.index]
         ends = d["episode_starts"][1:][d["episode"]] - 1                   # last step of each step's episode
         ahead = 1 if future == "next" else horizon
         self.future = np.minimum(np.arange(len(self.episode)) + ahead, ends)
@@ -459,7 +516,8 @@ class SequenceDataset:
             cot[end_of_cot] = True
         return {"prefix": self.prefix[self.episode[t]], "tokens": ids, "types": types, "cot_mask": cot,
                 "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
-                "state": self.states[t], "actions": self.chunks[t]}
+                "state": self.states[t], "actions": self.chunks[t],
+                "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32)}
 
     def batch(self, idx):
         return collate([self[int(i)] for i in idx], self.tok.pad_id)
@@ -486,7 +544,8 @@ def collate(samples, pad_id=0):
     return {"tokens": torch.from_numpy(tokens), "types": torch.from_numpy(types), "cot_mask": torch.from_numpy(cot),
             "instr": torch.from_numpy(instr),
             "act_mask": torch.from_numpy(act), "role": torch.from_numpy(role), "image": stack("image"),
-            "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions")}
+            "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions"),
+            "boxes": stack("boxes")}
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -28,8 +28,8 @@ import torch
 
 import data
 import sim
-from model import (IMG_NEXT, THINK, TEXT, ActionExpert, DiTConfig, build_model, generate, load_checkpoint,
-                   load_tokenizers, loc_value, LOC_WORDS)
+from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, build_model, generate,
+                   load_checkpoint, load_tokenizers, loc_value)
 from stage1_explicit import image_reliance, parse_config
 
 HOLDOUT = sim.HOLDOUT
@@ -275,23 +275,49 @@ def iou(a, b):
 
 
 @torch.no_grad()
+def answer(policy, obs, question, max_len=24):
+    """Greedy answer of a model to a grounding question ("where is the red cube") about one observation."""
+    g = Generator(policy.model, torch.as_tensor(obs["image"][None]),
+                  torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
+                  data.prompt_ids(policy.tok, question))
+    out = []
+    for _ in range(max_len):
+        nxt = int(g.logits().argmax())
+        if nxt in (policy.tok.eos_id, policy.tok.img_next_id):
+            break
+        out.append(nxt)
+        g.feed([nxt], [TEXT])
+    return policy.tok.decode(out)
+
+
+def box_scores(pairs):
+    """[(decoded box or None, true box)] -> {'iou', 'hit' (IoU >= 0.5), 'centre_err' (image widths), 'n'}; a missing
+    or malformed box counts as IoU 0 and centre error 1."""
+    ious = np.array([0.0 if b is None else iou(b, t) for b, t in pairs])
+    errs = [1.0 if b is None else float(np.linalg.norm((b[:2] + b[2:] - t[:2] - t[2:]) / 2)) for b, t in pairs]
+    return {"iou": float(ious.mean()), "hit": float((ious >= 0.5).mean()), "centre_err": float(np.mean(errs)),
+            "n": len(pairs)}
+
+
+@torch.no_grad()
 def bbox_at_start(ck, suite="single", episodes=100, split="train"):
     """Grounding before anything has moved: on `episodes` evaluation seeds, decode the explicit CoT of a Stage I model
-    at t = 0 and compare its BBox with env.bbox of the first target. A missing or malformed box counts as IoU 0.
-    Returns {'iou': mean IoU, 'hit': share with IoU >= 0.5, 'centre_err': mean centre distance (image widths), 'n'}."""
+    at t = 0 and compare its BBox with env.bbox of the first target; and ask it "where is the {first distractor
+    object}" (a grounding question, data.GroundingQuestions) and compare with that one's box.
+    Returns {"target": box_scores, "distractor": box_scores}."""
     policy = Policy(ck, mode="explicit")
     env = sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split)
-    ious, errs = [], []
+    target, distractor = [], []
     for i in range(episodes):
         obs, info = env.reset(seed=data.EVAL_SEED_START + i)
+        task = info["task"]
         policy.reset(info["instruction"])
-        box = parse_bbox(policy.chunk(obs)[1])
-        true = env.bbox(info["task"].targets[0])
-        ious.append(0.0 if box is None else iou(box, true))
-        errs.append(1.0 if box is None else float(np.linalg.norm((box[:2] + box[2:] - true[:2] - true[2:]) / 2)))
+        target.append((parse_bbox(policy.chunk(obs)[1]), env.bbox(task.targets[0])))
+        other = next(n for n in task.distractors if n.startswith("obj"))
+        cot = answer(policy, obs, data.QUESTIONS[0].format(task.names[other]))
+        distractor.append((parse_bbox(cot), env.bbox(other)))
     env.close()
-    return {"iou": float(np.mean(ious)), "hit": float(np.mean(np.array(ious) >= 0.5)),
-            "centre_err": float(np.mean(errs)), "n": episodes}
+    return {"target": box_scores(target), "distractor": box_scores(distractor)}
 
 
 @torch.no_grad()
@@ -425,28 +451,29 @@ def machine_line():
 # ----------------------------------------------------------------------------------------------------------------
 @dataclass
 class Budget:
-    single_episodes: int = 200      # demonstrations (data.py)
-    long_episodes: int = 60
+    single_episodes: int = 600      # demonstrations (data.py)
+    long_episodes: int = 150
     s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
     s2: int = 500                   # Stage II steps per sub-stage
     s3: int = 2000                  # Stage III steps
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
-    eval_holdout: int = 30
-    eval_modes: int = 15            # episodes for the other modes (explicit CoT, Stage II FAST, no CoT)
+    eval_holdout: int = 50
+    eval_modes: int = 50            # episodes for the other modes (explicit CoT, Stage II FAST, no CoT)
     abl_s1: int = 400               # ablation variants: reduced budget
     abl_s2: int = 60
     abl_s3: int = 250
-    abl_eval: int = 20
-    robust_eval: int = 15
+    abl_eval: int = 50
+    robust_eval: int = 50
     latency_calls: int = 50
+    bbox_eval: int = 100            # evaluation seeds for the t = 0 BBox IoU
     max_steps: int = 0              # episode step limit (0: the suite's own, sim.MAX_STEPS)
     quick: bool = False
 
 
 QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, s2=3, s3=8, eval_single=2, eval_long=1,
                       eval_holdout=1, eval_modes=1, abl_s1=4, abl_s2=2, abl_s3=4, abl_eval=1, robust_eval=1,
-                      latency_calls=3, max_steps=16, quick=True)
+                      latency_calls=3, bbox_eval=2, max_steps=16, quick=True)
 
 
 class Timer:
@@ -604,13 +631,17 @@ def pipeline(args):
              for name, ck in (("with EMA (tau_v = 0.99)", f"{root}/runs/ablations/stage1_full/ckpt.pt"),
                               ("without EMA (tau_v = 0)", f"{root}/runs/ablations/no_ema/stage1/ckpt.pt"))}
     reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, 16 if B.quick else 128)
+    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, f"{runs}/stage1/ckpt.pt", "single",
+                          B.bbox_eval)
+    timer.run("grounding: attention figure", lambda: attention_png(
+        f"{res_dir}/bbox_attention.png", bbox_attention(f"{runs}/stage1/ckpt.pt", range(seed0, seed0 + 6))))
     role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
                          f"{res_dir}/latents_pca.png", 8 if B.quick else 200)
     captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
                          [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"],
                          max_steps=B.max_steps or None)
     summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions,
-                            reliance)
+                            reliance, grounding)
     with open(f"{res_dir}/summary.md", "w") as f:
         f.write(summary)
     with open(f"{res_dir}/summary.json", "w") as f:
@@ -625,7 +656,7 @@ TARGETS = {"single": 0.9, "long": 0.7}   # the issue's targets for the LaRA poli
 
 
 def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions,
-                  reliance):
+                  reliance, grounding):
     cmd = "python eval.py --pipeline" + (" --quick" if B.quick else "")
     out = ["# LaRA-VLA-small: results", "",
            f"Written by `{cmd}` on {machine_line()}; total {timer.times and sum(timer.times.values()) / 60:.1f} min."
@@ -680,13 +711,29 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
                      [("train w/o CoT, infer w/o CoT", pct(abl["no CoT"]["result"])),
                       ("train w/ CoT, infer w/o CoT", pct(abl["LaRA, infer w/o CoT"]["result"])),
                       ("train w/ CoT, infer w/ CoT", pct(abl[LARA_ABL]["result"]))]), ""]
+    out += ["## Does the policy look at the image?", "",
+            "The main Stage I model's losses on 128 training samples with their own images and with the images "
+            "shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and L_reasoning are "
+            "L_cot's parts. A loss that rises with shuffled images is one that the image answers "
+            "(`eval.image_reliance`, also printed at the end of every Stage I run):", "",
+            md_table(["loss", "own images", "shuffled images", "shuffled / own"],
+                     [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
+                      for k, v in reliance.items()]), "",
+            f"Grounding before anything has moved (`eval.bbox_at_start`): on {grounding['target']['n']} evaluation "
+            "seeds at t = 0, the BBox that the Stage I model writes in its CoT (explicit decoding) against `env.bbox` "
+            "of the target, and its answer to \"where is the {first distractor object}\" against that object's box "
+            "(a missing or malformed box counts as IoU 0). Target: mean IoU at least 0.5.", "",
+            md_table(["what", "mean IoU", "IoU >= 0.5", "mean centre error (image widths)"],
+                     [(w, f"{g['iou']:.2f}", f"{100 * g['hit']:.0f}%", f"{g['centre_err']:.3f}")
+                      for w, g in (("target, in the CoT", grounding["target"]),
+                                   ("a distractor, asked", grounding["distractor"]))]), "",
+            "![attention of the BBox positions](bbox_attention.png)", "",
+            "Where the model looks while it writes the BBox: the attention of the positions that predict the four "
+            "location words to the 4x4 image tokens, averaged over layers and heads (red), on the first evaluation "
+            "seeds at t = 0; the true box in green, the decoded one in yellow.", ""]
     out += ["## Latent analysis", "",
             md_table(["img_next latents (Stage I, reduced budget)", "effective rank"],
                      [(k, f"{v:.1f}") for k, v in erank.items()]), "",
-            "Does the policy look at the image? The main Stage I model's losses on training samples with their own "
-            "images and with the images shuffled across the batch (instruction, state and CoT text kept):", "",
-            md_table(["loss", "own images", "shuffled images"],
-                     [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}") for k, v in reliance.items()]), "",
             "![thinking latents](latents_pca.png)", "",
             "PCA of the three thinking latents of the main Stage III model on training samples: subtask (red), bbox "
             f"(green), reasoning (blue), instruction tokens' states (grey). Nearest-centroid accuracy of the role in "
@@ -710,7 +757,8 @@ def update_readme(path, summary):
         print(f"{path} has no {README_START} ... {README_END} markers: not updated")
         return
     body = summary.split("\n", 1)[1].replace("](latents_pca.png)", "](results/latents_pca.png)") \
-        .replace("](rollouts.png)", "](results/rollouts.png)").replace("\n## ", "\n### ")
+        .replace("](rollouts.png)", "](results/rollouts.png)") \
+        .replace("](bbox_attention.png)", "](results/bbox_attention.png)").replace("\n## ", "\n### ")
     a, b = text.index(README_START) + len(README_START), text.index(README_END)
     with open(path, "w") as f:
         f.write(text[:a] + "\n" + body.strip() + "\n" + text[b:])

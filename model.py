@@ -323,6 +323,18 @@ class ModelConfig:
 VLM_STATE = (2, 3)
 
 
+GROUND_GRID = 8   # the grounding head's map of the image: 8 x 8 cells of 8 x 8 pixels
+
+
+def cell_coverage(boxes, g):
+    """(..., 4) normalised boxes [x1 y1 x2 y2] -> (..., g, g): the fraction of each cell (row, column) inside the box."""
+    edges = torch.arange(g + 1, device=boxes.device, dtype=boxes.dtype) / g
+    lo, hi = edges[:-1], edges[1:]
+    cover_x = (torch.minimum(hi, boxes[..., 2:3]) - torch.maximum(lo, boxes[..., 0:1])).clamp(min=0) * g   # (..., g)
+    cover_y = (torch.minimum(hi, boxes[..., 3:4]) - torch.maximum(lo, boxes[..., 1:2])).clamp(min=0) * g
+    return cover_y[..., :, None] * cover_x[..., None, :]
+
+
 class InstructionFiLM(nn.Module):
     """Instruction ids (B, L) -> per conv layer a FiLM scale and shift (Perez et al. 2018; RT-1 and CLIPort condition
     their image encoders the same way). A GRU reads the words in order, so "red cube ... blue bowl" differs from
@@ -368,6 +380,16 @@ class VisionEncoder(nn.Module):
         # the "projector" into the transformer's width; its LayerNorm fixes the scale of the visual tokens, so the
         # EMA targets of L_vis cannot drift to ever larger norms (they did without it: L_vis grew from 0.2 to 50)
         self.proj = nn.Sequential(nn.Linear(d, d), nn.LayerNorm(d))
+        # the grounding head: from each visual token, where in its cell (on an 8x8 grid of the image) the named
+        # object and the named container lie (see grounding_loss)
+        self.sub = max(1, GROUND_GRID // self.grid)
+        self.ground = nn.Linear(d, 2 * self.sub ** 2)
+
+    def ground_logits(self, tokens):
+        """(B, Nv, d) visual tokens -> (B, 2, G, G) logits: is this cell covered by the object / the container?"""
+        B, g, s = tokens.shape[0], self.grid, self.sub
+        x = self.ground(tokens).view(B, g, g, 2, s, s)                 # token (i, j) -> its s x s sub-cells
+        return x.permute(0, 3, 1, 4, 2, 5).reshape(B, 2, g * s, g * s)
 
     def forward(self, image, instr=None):
         B, H, W, _ = image.shape
@@ -507,6 +529,7 @@ class LaRAVLA(nn.Module):
         whole prefix, as Coconut's reference code does. Both give the same numbers.
         """
         pre_x, pre_types = self.prefix(batch["image"], batch["state"], batch["instr"])
+        self.visual = pre_x[:, :self.cfg.n_vis]   # the visual tokens, kept for the grounding loss
         types = torch.cat([pre_types, batch["types"]], 1)                  # (B, T)
         pos = self.positions(types)
         x = torch.cat([pre_x, self.tok_emb(batch["tokens"])], 1) + self.pos_emb(pos)   # (B, T, d)
@@ -547,6 +570,16 @@ def next_token_loss(model, h_text, tokens, mask):
     return F.cross_entropy(logits, tokens[:, 1:][tgt_mask])
 
 
+def grounding_loss(model, boxes):
+    """L_ground: binary cross-entropy between the grounding head's 8x8 maps (from the visual tokens of the last
+    forward) and the share of each cell that the segment's object and the target container cover; boxes (B, 2, 4).
+    Not in the paper: it stands in for the grounding a pretrained VLM brings. Only the named things' pixels can
+    answer it, so it keeps the encoder from collapsing to the image-blind solution (measured: without it the visual
+    tokens of different images end up nearly equal, and the BBox ignores the image)."""
+    logits = model.vision.ground_logits(model.visual)                    # (B, 2, G, G)
+    return F.binary_cross_entropy_with_logits(logits, cell_coverage(boxes, logits.shape[-1]))
+
+
 COT_PARTS = ("subtask", "bbox", "reasoning")   # role ids 1, 2, 3 in a batch (data.SequenceDataset)
 
 
@@ -566,6 +599,8 @@ def vlm_losses(model, batch, use_cache=True):
             part = batch["cot_mask"] & (batch["role"] == j)
             if part[:, 1:].any():
                 out[f"L_{name}"] = next_token_loss(model, h_text, batch["tokens"], part)
+    if "boxes" in batch:
+        out["L_ground"] = grounding_loss(model, batch["boxes"])
     is_next = types == IMG_NEXT
     if is_next.any():
         B = h.shape[0]

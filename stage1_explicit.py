@@ -76,6 +76,15 @@ class Args(TrainArgs):
     """peak learning rate (the paper's 1e-5 is for fine-tuning a pretrained VLM; this one trains from scratch)"""
     w_vis: float = 0.1
     """weight of L_vis (paper: 0.1 in Stage I)"""
+    w_ground: float = 1.0
+    """weight of L_ground, the grounding head's loss on the visual tokens (not in the paper; 0 switches it off)"""
+    qa_batch: int = 16
+    """grounding questions per step on fresh scenes ("where is the red cube @ BBox: [...]."), about distractors too;
+    their L_cot (logged as L_qa) and L_ground join the loss (not in the paper; 0 switches them off)"""
+    early_frac: float = 0.0
+    """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
+    early_steps: int = 4
+    """what counts as an early frame for early_frac"""
     tau_v: float = 0.99
     """EMA decay of the img_next target encoder (paper: tau_v)"""
     ema_every: int = 1
@@ -217,12 +226,16 @@ class Sampler:
     batch_size is the global batch: under torchrun every rank draws the same indices and keeps its own slice of
     batch_size / world_size of them, so N processes together see the samples one process would."""
 
-    def __init__(self, dataset, batch_size, seed):
+    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4):
         self.dataset, self.batch_size = dataset, batch_size
         self.rng = np.random.default_rng(seed)
+        self.n_early = int(round(early_frac * batch_size))
+        self.early = np.flatnonzero(dataset.t_in_episode < early_steps) if self.n_early else None
 
     def __call__(self):
         idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
+        if self.n_early:      # oversample the frames where the gripper has not moved yet: only the image tells
+            idx[:self.n_early] = self.early[self.rng.integers(0, len(self.early), self.n_early)]
         n = self.batch_size // world_size()
         return self.dataset.batch(idx[rank() * n:(rank() + 1) * n])
 
@@ -381,7 +394,8 @@ def main(argv=None):
                                     n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
-    sample = Sampler(dataset, args.batch_size, args.seed + start)
+    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps)
+    questions = data.GroundingQuestions(tok, seed=args.seed + start + 1000 * rank()) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)
@@ -390,7 +404,11 @@ def main(argv=None):
 
     def loss_fn(step):
         terms = vlm_losses(model, to_device(sample(), device))
-        loss = terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"]
+        loss = terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"] + args.w_ground * terms["L_ground"]
+        if questions is not None:
+            qa = vlm_losses(model, to_device(questions.batch(args.qa_batch // world_size()), device))
+            terms["L_qa"] = qa["L_cot"]
+            loss = loss + qa["L_cot"] + args.w_ground * qa["L_ground"]
         return loss, {k: v.item() for k, v in terms.items()}
 
     def after_step(step):
@@ -407,8 +425,9 @@ def main(argv=None):
     reliance = image_reliance((model, tok, fast, data_config(args)), dataset.data, n=64 if args.quick else 128)
     print("stage1: image reliance (loss with own images -> with images shuffled across the batch): " +
           ", ".join(f"{k} {v['own']:.3f} -> {v['shuffled']:.3f}" for k, v in reliance.items()))
-    with open(os.path.join(args.out, "metrics.jsonl"), "a") as f:
-        f.write(json.dumps({"step": args.steps, "image_reliance": reliance}) + "\n")
+    if rank() == 0:
+        with open(os.path.join(args.out, "image_reliance.json"), "w") as f:
+            json.dump(reliance, f, indent=1)
     return progress.last
 
 

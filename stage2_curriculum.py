@@ -19,9 +19,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+import data
 from model import build_model, load_checkpoint, load_tokenizers, vlm_losses
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
-                             parse_config, save_on_rank0, setup, to_device, train_steps)
+                             parse_config, rank, save_on_rank0, setup, to_device, train_steps, world_size)
 
 
 @dataclass
@@ -38,6 +39,10 @@ class Args(TrainArgs):
     """peak learning rate of each sub-stage (each restarts the cosine schedule with a fresh AdamW)"""
     w_vis: float = 0.2
     """weight of L_vis (paper: 0.2 in Stage II)"""
+    w_ground: float = 1.0
+    """weight of L_ground, the grounding head's loss on the visual tokens (not in the paper; 0 switches it off)"""
+    qa_batch: int = 16
+    """grounding questions per step on fresh scenes, as in Stage I (the BBox they answer stays explicit text)"""
     anneal_cot: bool = True
     """anneal the weight of L_cot linearly from 1 to 0 over the stage (--no-anneal-cot keeps it at 1)"""
     mix_prob: float = 0.0
@@ -74,6 +79,7 @@ def main(argv=None):
     datasets = {k: build_dataset(args.data, "stage1" if k == 0 else ("stage2", k), tok, fast, dcfg)
                 for k in range(N_SUB + 1)}
     rng = np.random.default_rng(args.seed)
+    questions = data.GroundingQuestions(tok, seed=args.seed + 10 * done + 2000 + 1000 * rank()) if args.qa_batch else None
     total = N_SUB * args.steps_per_substage
     progress = Progress(args.out, total, args.log_every, done * args.steps_per_substage, "stage2 ")
     model.train()
@@ -89,7 +95,12 @@ def main(argv=None):
             j = k if rng.random() >= args.mix_prob else int(rng.integers(0, k))
             terms = vlm_losses(model, to_device(samplers[j](), device))
             w_cot = cot_weight(offset + step, total, args.anneal_cot)
-            loss = w_cot * terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"]
+            loss = w_cot * terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"] + \
+                args.w_ground * terms["L_ground"]
+            if questions is not None:     # co-training on grounding questions keeps the encoder grounded
+                qa = vlm_losses(model, to_device(questions.batch(args.qa_batch // world_size()), device))
+                terms["L_qa"] = qa["L_cot"]
+                loss = loss + qa["L_cot"] + args.w_ground * qa["L_ground"]
             return loss, {**{n: v.item() for n, v in terms.items()}, "w_cot": w_cot, "n_think": j}
 
         def after_step(step):

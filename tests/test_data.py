@@ -358,3 +358,34 @@ def test_single_and_long_files_merge_episode_by_episode(sim_dataset, tmp_path):
     assert list(m["instructions"][-2:]) == list(b["instructions"])
     ds = data.SequenceDataset(m, *data.build_tokenizers(m), mode="stage1")
     assert len(ds) == len(m["images"])
+
+
+# ---- grounding questions ---------------------------------------------------------------------------------------------
+def test_grounding_questions_ask_about_every_kind_of_thing_with_its_true_box(single):
+    tok, _ = data.build_tokenizers(single)
+    qa = data.GroundingQuestions(tok, seed=0)
+    b = qa.batch(24)
+    asked = set()
+    for i in range(24):
+        question = tok.decode(b["instr"][i][b["instr"][i] > 0])
+        assert any(question == "<bos>" + data.prompt_text(q.format(n)) for q in data.QUESTIONS
+                   for n in data.THING_NAMES), question
+        asked.add(question.split()[-2])                        # the shape or container kind
+        answer = tok.decode(b["tokens"][i][b["cot_mask"][i]])  # the answer is all CoT: the BBox, then EOS
+        words = re.fullmatch(r".*BBox: \[(<loc\d+>)(<loc\d+>)(<loc\d+>)(<loc\d+>)\]\.<eos>", answer).groups()
+        assert np.allclose([loc_value(w) for w in words], np.clip(b["boxes"][i, 0].numpy(), 0, 1 - 1e-9),
+                           atol=0.5 / N_LOC + 1e-6)
+        assert b["boxes"][i, 1].abs().sum() == 0 and not b["act_mask"][i].any()
+    assert {"cube", "cylinder"} & asked and {"bowl", "plate", "basket"} & asked   # objects and containers
+    # the first 4 questions are about the scene of seed QA_SEED_START: the box is the asked thing's in that scene
+    matched = 0
+    for suite in ("single", "long"):
+        env = sim.PickPlaceEnv(suite, holdout=sim.HOLDOUT)
+        _, info = env.reset(seed=data.QA_SEED_START)
+        for i in range(4):
+            thing = tok.decode(b["instr"][i][b["instr"][i] > 0]).split(" the ")[1][:-3]   # "red cube"
+            names = [n for n, p in info["task"].names.items() if p == thing]
+            matched += bool(names) and np.allclose(env.bbox(names[0]), b["boxes"][i, 0].numpy(), atol=1e-6)
+    assert matched == 4
+    assert data.QA_SEED_START <= qa.next_seed - 1 < data.EVAL_SEED_START
+    assert len(tok.encode("where is the red cube")) == 5                        # the question words are in the vocab

@@ -71,3 +71,48 @@ def test_png_writer_round_trips(tmp_path):
     idat = raw[raw.index(b"IDAT") + 4:raw.index(b"IEND") - 8]
     rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(7, 1 + 5 * 3)
     assert np.array_equal(rows[:, 1:].reshape(7, 5, 3), img)
+
+
+# ---- the shortcut check -------------------------------------------------------------------------------------------
+def _tiny_vlm(sim_dataset):
+    import torch
+    import data
+    from model import LaRAVLA, ModelConfig
+    tok, fast = data.build_tokenizers(sim_dataset)
+    torch.manual_seed(0)
+    model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=32, n_layer=2, n_head=2))
+    return model, tok, fast, {"img_next": True, "horizon": 8}
+
+
+def test_image_reliance_is_equal_for_a_blind_model_and_differs_for_one_that_looks(sim_dataset):
+    import torch
+    model, tok, fast, dcfg = _tiny_vlm(sim_dataset)
+    with torch.no_grad():            # large random weights: every output depends strongly on every input
+        for p in model.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.3)
+    looks = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=32)
+    assert set(looks) == {"L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis"}
+    assert all(abs(v["own"] - v["shuffled"]) > 1e-4 for v in looks.values())
+    with torch.no_grad():            # a blind encoder: every image gives the same visual tokens
+        model.vision.proj[0].weight.zero_()
+        model.vision.proj[0].bias.zero_()
+    blind = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=32)
+    assert all(abs(v["own"] - v["shuffled"]) < 1e-6 for v in blind.values())
+
+
+def test_shuffled_images_go_to_other_samples():
+    import torch
+    b = {"image": torch.arange(6)[:, None], "image_next": torch.arange(6)[:, None] + 10, "state": torch.zeros(6)}
+    from stage1_explicit import shuffle_images
+    s = shuffle_images(b, seed=3)
+    assert sorted(s["image"].flatten().tolist()) == list(range(6)) and (s["image"] != b["image"]).all()
+    assert torch.equal(s["image_next"] - 10, s["image"]) and s["state"] is b["state"]
+
+
+def test_bbox_parsing_and_iou():
+    assert np.allclose(ev.parse_bbox("Subtask: x. BBox: [<loc0><loc16><loc31><loc63>]. Reasoning: y."),
+                       [0.5 / 64, 16.5 / 64, 31.5 / 64, 63.5 / 64])
+    assert ev.parse_bbox("BBox: [<loc0><loc16><loc31>].") is None
+    assert ev.iou([0, 0, 0.5, 0.5], [0, 0, 0.5, 0.5]) == 1.0 and ev.iou([0, 0, 0.1, 0.1], [0.2, 0.2, 0.3, 0.3]) == 0
+    assert np.isclose(ev.iou([0, 0, 0.2, 0.1], [0.1, 0, 0.3, 0.1]), 1 / 3)

@@ -236,3 +236,24 @@ def test_film_makes_the_visual_tokens_depend_on_the_instruction_in_order():
         assert not torch.allclose(model.vision(image, a), model.vision(image, b), atol=1e-4)
         padded = torch.cat([a, torch.zeros(1, 3, dtype=torch.long)], 1)           # right padding is ignored
         assert torch.allclose(model.vision(image, a), model.vision(image, padded), atol=1e-6)
+
+
+def test_cell_coverage_is_the_share_of_each_cell_inside_the_box():
+    from model import cell_coverage
+    c = cell_coverage(torch.tensor([[0.1, 0.3, 0.2, 0.35], [0.0, 0.0, 1.0, 1.0]]), 8)
+    assert c.shape == (2, 8, 8) and torch.allclose(c[1], torch.ones(8, 8))
+    assert torch.isclose(c[0].sum() / 64, torch.tensor(0.1 * 0.05))             # areas add up
+    assert torch.isclose(c[0, 2, 0], torch.tensor(0.2 * 0.4)) and torch.isclose(c[0, 2, 1], torch.tensor(0.6 * 0.4))
+    assert c[0, 3].sum() == 0 and c[0, :, 2:].sum() == 0                         # row 3, columns 2+: outside
+
+
+def test_grounding_head_maps_each_visual_token_to_its_own_cells():
+    """Token (i, j) of a 4x4 grid speaks for the 2x2 cells (2i.., 2j..) of the 8x8 map, nowhere else."""
+    model = tiny_model()                                     # n_vis = 4: a 2x2 grid, each token 4x4 cells
+    tokens = torch.zeros(1, 4, model.cfg.d_model)
+    tokens[0, 1] = torch.randn(model.cfg.d_model)            # token (0, 1): top right
+    with torch.no_grad():
+        model.vision.ground.bias.zero_()
+        m = model.vision.ground_logits(tokens)[0]            # (2, 8, 8)
+    assert m.shape == (2, 8, 8) and m[:, :4, 4:].abs().sum() > 0
+    assert m[:, 4:].abs().sum() == 0 and m[:, :, :4].abs().sum() == 0
