@@ -27,7 +27,7 @@ Seeds: training episodes use seeds 0, 1, 2, ... (`--seed-start`; an episode the 
 seed is used); evaluation uses seeds from EVAL_SEED_START = 1_000_000 upward. collect() asserts that the ranges never
 meet. Training data leave out sim.HOLDOUT's combinations (split "train") so that eval.py can test generalisation.
 
-    python data.py --suite single --episodes 200 --out data/single.npz   # collect, annotate, write one .npz
+    python data.py --suite single --out data/single.npz    # 600 episodes: collect, annotate, write one .npz
     python data.py --fast-report data/single.npz                         # FAST tokens per chunk vs H x D
     python data.py --bench-batch data/single.npz                         # time to build a batch of 32
 """
@@ -53,9 +53,12 @@ MINOR = 1 / 3              # an axis is named only if it is at least this fracti
 STATE_STATS = {"low": [*map(float, sim.EE_LOW), 0.0], "high": [*map(float, sim.EE_HIGH), 1.0]}
 
 
+DEFAULT_EPISODES = {"single": 600, "long": 150}
+
+
 def regenerate_hint(path):
     suite = "long" if "long" in os.path.basename(path) else "single"
-    return f"run python data.py --suite {suite} --episodes 200 --out {path} to regenerate it"
+    return f"run python data.py --suite {suite} --out {path} to regenerate it"
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -590,7 +593,9 @@ def bench_batch(path, batch_size=32, n=200):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", default="single", choices=["single", "long"], help="task suite to collect")
-    p.add_argument("--episodes", type=int, default=200, help="successful episodes to keep")
+    p.add_argument("--episodes", type=int, default=None,
+                   help=f"successful episodes to keep (default: {DEFAULT_EPISODES['single']} single, "
+                        f"{DEFAULT_EPISODES['long']} long)")
     p.add_argument("--out", default=None, help="dataset file to write (default data/<suite>.npz)")
     p.add_argument("--seed-start", type=int, default=0, help="first training seed (must stay below EVAL_SEED_START)")
     p.add_argument("--dart-noise", type=float, default=0.0,
@@ -606,7 +611,8 @@ def main(argv=None):
         return bench_batch(args.bench_batch)
     out = args.out or f"data/{args.suite}.npz"
     t0 = time.time()
-    episodes = collect(args.suite, args.episodes, args.seed_start, args.split, noise=args.dart_noise)
+    n = args.episodes or DEFAULT_EPISODES[args.suite]
+    episodes = collect(args.suite, n, args.seed_start, args.split, noise=args.dart_noise)
     save_dataset(out, episodes, args.suite)
     print(f"wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB); total time {time.time() - t0:.1f}s")
 

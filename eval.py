@@ -363,13 +363,13 @@ def draw_box(img, box, rgb):
 
 
 def attention_png(path, frames, scale=4):
-    """bbox_attention's frames -> one PNG: each frame with the attention map as a heat overlay, the true box in
-    green and the decoded box in yellow."""
+    """bbox_attention's frames -> one PNG: each frame darkened where the BBox positions do not look (brightness =
+    attention, the most attended cell at full brightness), the true box in green and the decoded box in yellow."""
     tiles = []
     for image, amap, box, true in frames:
         big = image.repeat(scale, 0).repeat(scale, 1).astype(np.float64)
         heat = np.kron(amap / max(amap.max(), 1e-9), np.ones((big.shape[0] // amap.shape[0],) * 2))
-        tile = (0.45 * big + 0.55 * heat[..., None] * np.array([255.0, 40.0, 0.0])).clip(0, 255).astype(np.uint8)
+        tile = (big * (0.15 + 0.85 * heat[..., None])).clip(0, 255).astype(np.uint8)
         draw_box(tile, true, (0, 255, 0))
         if box is not None:
             draw_box(tile, box, (255, 255, 0))
@@ -794,6 +794,10 @@ class Args:
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50
     """calls per mode for --latency"""
+    grounding: bool = False
+    """for a Stage I --ckpt: image reliance per loss on --data and the t = 0 BBox IoU on --episodes evaluation seeds"""
+    data: str = "data/single.npz,data/long.npz"
+    """dataset file(s) for --grounding's image reliance"""
     seed: int = 0
     """offset of the evaluation seeds"""
     threads: int = 2
@@ -813,6 +817,13 @@ def main(argv=None):
         for name, r in lat.items():
             print(f"{name}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms over {r['n']} calls")
         return lat
+    if args.grounding:
+        for k, v in image_reliance(args.ckpt, args.data).items():
+            print(f"{k}: own images {v['own']:.3f}, shuffled {v['shuffled']:.3f} ({v['shuffled'] / v['own']:.2f}x)")
+        for k, v in bbox_at_start(args.ckpt, args.suite, args.episodes, args.split).items():
+            print(f"t = 0 BBox of the {k}: mean IoU {v['iou']:.3f}, IoU >= 0.5 in {100 * v['hit']:.0f}%, "
+                  f"centre error {v['centre_err']:.3f} (n = {v['n']})")
+        return
     perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")

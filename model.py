@@ -623,7 +623,7 @@ class DiTConfig:
     n_head: int = 4
     action_dim: int = 4
     horizon: int = 8
-    state_dim: int = 4
+    state_cols: tuple = VLM_STATE   # columns of the normalised state the DiT reads: z and opening (no x, y), or all 4
     n_future: int = 4            # learned "future tokens" as in GR00T N1.5
     flow_steps: int = 4          # Euler steps at inference, as the official code
     tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
@@ -669,7 +669,7 @@ class ActionExpert(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.state_in = nn.Linear(cfg.state_dim, d)
+        self.state_in = nn.Linear(len(cfg.state_cols), d)
         self.future = nn.Parameter(torch.randn(cfg.n_future, d) * 0.02)
         self.action_in = nn.Linear(cfg.action_dim, d)
         self.pos = nn.Parameter(torch.randn(1 + cfg.n_future + cfg.horizon, d) * 0.02)
@@ -682,6 +682,7 @@ class ActionExpert(nn.Module):
     def forward(self, a_tau, tau, state, cond, cond_pad):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
         B = a_tau.shape[0]
+        state = state[:, list(self.cfg.state_cols)]                             # (B, S)
         x = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1), self.action_in(a_tau)], 1)
         x = x + self.pos                                                        # (B, 1 + nf + H, d)
         c = self.time_mlp(timestep_embedding(tau, self.cfg.d_model))          # (B, d)

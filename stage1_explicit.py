@@ -5,11 +5,19 @@ The model reads [image] [state] instruction " @ " and learns, by teacher forcing
 <img_next> positions, and to emit the FAST tokens of the action chunk:
 
     L = L_cot + 0.1 * L_vis + L_act_dis          (paper, appendix table "Hyperparameter settings")
+        + L_ground + L_qa + L_ground(questions)  (not in the paper: the grounding signal, see below)
+
+The VLM sees no end-effector x, y (its state token is height and gripper opening only): the expert heads straight
+for its target, so x, y would tell the answer and the model would never learn to look. What takes the place of a
+pretrained VLM's grounding: L_ground, a head on the visual tokens that marks the cells of the named object and
+container (model.grounding_loss), and 16 grounding questions per step about any thing of a fresh scene
+(data.GroundingQuestions; their CoT loss is L_qa). At the end the run prints its image reliance (each loss with own
+and with shuffled images; eval.image_reliance) and writes it to image_reliance.json.
 
 L_vis is the L1 distance to the EMA target encoder's latents of the future frame; the target is updated every
 `ema_every` steps by theta_bar = tau_v * theta_bar + (1 - tau_v) * theta. AdamW, cosine schedule with 10% warm-up.
 
-    python data.py --suite single --episodes 200 --out data/single.npz   # once
+    python data.py --suite single && python data.py --suite long       # once
     python stage1_explicit.py                  # writes runs/stage1/ckpt.pt and runs/stage1/metrics.jsonl
     python stage1_explicit.py --quick          # a smoke run in seconds
     torchrun --standalone --nproc_per_node 2 stage1_explicit.py   # 2 processes (DDP), the same global batch

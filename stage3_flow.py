@@ -55,6 +55,8 @@ class Args(TrainArgs):
     """Euler steps at inference (official code: 4)"""
     tau_dist: str = "uniform"
     """flow time distribution in training: 'uniform' (paper) or 'beta' (Beta(1.5, 1))"""
+    dit_state: str = "z_opening"
+    """what the DiT reads of the state: 'z_opening' (no x, y: the shortcut of the VLM) or 'full' (GR00T style)"""
 
 
 QUICK = dict(steps=20, batch_size=8, dit_d_model=64, dit_layers=2, log_every=5)
@@ -65,6 +67,15 @@ def stage3_mode(source_stage, dcfg):
     if source_stage == "stage2":
         return "stage3"
     return "stage1" if dcfg["cot"] == "explicit" else "nocot"
+
+
+def dit_state_cols(name):
+    if name not in DIT_STATE:
+        raise SystemExit(f"--dit-state {name!r}: use one of {', '.join(DIT_STATE)}")
+    return DIT_STATE[name]
+
+
+DIT_STATE = {"z_opening": (2, 3), "full": (0, 1, 2, 3)}
 
 
 def dit_condition(model, batch):
@@ -90,7 +101,8 @@ def main(argv=None):
     dcfg = dict(ck["data_config"])
     dit_cfg = DiTConfig(**ck["dit_config"]) if args.resume else DiTConfig(
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
-        horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist)
+        horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
+        state_cols=dit_state_cols(args.dit_state))
     dit = ActionExpert(dit_cfg).to(device)
     if args.resume:
         dit.load_state_dict(ck["dit"])

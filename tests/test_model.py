@@ -160,7 +160,7 @@ def test_euler_sampler_with_exact_velocity_reaches_target():
 def test_dit_learns_a_toy_conditional_distribution():
     """Two conditions, each with its own action chunk: the DiT's loss falls and samples land near the right mode."""
     torch.manual_seed(0)
-    cfg = DiTConfig(d_cond=8, d_model=32, n_layer=2, n_head=2, action_dim=2, horizon=4, state_dim=2, n_future=1)
+    cfg = DiTConfig(d_cond=8, d_model=32, n_layer=2, n_head=2, action_dim=2, horizon=4, state_cols=(0, 1), n_future=1)
     dit = ActionExpert(cfg)
     modes = torch.tensor([[0.8, -0.6], [-0.7, 0.5]])
     opt = torch.optim.AdamW(dit.parameters(), lr=3e-3)
@@ -257,3 +257,17 @@ def test_grounding_head_maps_each_visual_token_to_its_own_cells():
         m = model.vision.ground_logits(tokens)[0]            # (2, 8, 8)
     assert m.shape == (2, 8, 8) and m[:, :4, 4:].abs().sum() > 0
     assert m[:, 4:].abs().sum() == 0 and m[:, :, :4].abs().sum() == 0
+
+
+def test_dit_reads_only_its_state_columns():
+    torch.manual_seed(0)
+    dit = ActionExpert(DiTConfig(d_cond=8, d_model=16, n_layer=2, n_head=2, horizon=4, n_future=1)).eval()
+    a, tau, cond, pad = torch.randn(2, 4, 4), torch.rand(2), torch.randn(2, 3, 8), torch.zeros(2, 3, dtype=torch.bool)
+    state = torch.rand(2, 4)
+    moved, lifted = state.clone(), state.clone()
+    moved[:, :2] += 0.5                                   # x, y: not read by the default DiT (z and opening only)
+    lifted[:, 2] += 0.5
+    with torch.no_grad():
+        v = dit(a, tau, state, cond, pad)
+        assert torch.equal(v, dit(a, tau, moved, cond, pad))
+        assert not torch.allclose(v, dit(a, tau, lifted, cond, pad))

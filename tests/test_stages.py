@@ -49,6 +49,16 @@ def test_stage1_every_loss_term_falls(stage1_run):
         assert last < ratio * first, f"{key}: {first:.3f} -> {last:.3f}"
 
 
+def test_stage1_bbox_is_read_from_the_image(stage1_run):
+    """The VLM has no end-effector x, y, so only the pixels tell where the target is: after a short Stage I run the
+    BBox part of L_cot must be clearly worse with images shuffled across the batch (eval.image_reliance, written by
+    Stage I at its end). A model that found a shortcut around the image would score the same on both."""
+    with open(os.path.join(stage1_run, "image_reliance.json")) as f:
+        r = json.load(f)
+    assert r["L_bbox"]["shuffled"] > 1.2 * r["L_bbox"]["own"], r["L_bbox"]
+    assert r["L_cot"]["shuffled"] > r["L_cot"]["own"], r["L_cot"]
+
+
 def test_stage2_curriculum_thinking_tokens_and_cot_loss(stage2_run):
     rows = metrics(stage2_run)
     assert [r["step"] for r in rows] == list(range(10, 121, 10))
