@@ -338,9 +338,11 @@ class InstructionFiLM(nn.Module):
             nn.init.zeros_(h.bias)
 
     def forward(self, instr):
-        lengths = (instr != 0).sum(1).clamp(min=1).cpu()                      # pad id is 0
-        packed = nn.utils.rnn.pack_padded_sequence(self.emb(instr), lengths, batch_first=True, enforce_sorted=False)
-        e = self.gru(packed)[1][0]                                             # (B, d_instr): the last hidden state
+        lengths = (instr != 0).sum(1).clamp(min=1)                            # pad id is 0
+        x = self.emb(instr)
+        if bool((lengths < instr.shape[1]).any()):   # padded rows: pack, so the GRU stops at each row's last word
+            x = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        e = self.gru(x)[1][0]                                                  # (B, d_instr): the last hidden state
         return [h(e)[:, :, None, None].chunk(2, dim=1) for h in self.heads]   # [(gamma, beta) each (B, c, 1, 1)]
 
 
@@ -603,32 +605,48 @@ def timestep_embedding(tau, dim):
 
 
 class DiTBlock(nn.Module):
-    """Adaptive-layer-norm block: attention (cross to the VLM states, or self) then MLP, gated by the timestep."""
+    """Adaptive-layer-norm block: attention (cross to the VLM states, or self) then MLP, gated by the timestep.
+
+    q, k, v are plain Linear layers (not nn.MultiheadAttention) so that a cross block's keys and values of the VLM
+    states can be computed once per action chunk and reused by every Euler step (ActionExpert.sample)."""
 
     def __init__(self, d, n_head, cross):
         super().__init__()
-        self.cross = cross
+        self.cross, self.n_head = cross, n_head
         self.ln1 = nn.LayerNorm(d, elementwise_affine=False)
         self.ln2 = nn.LayerNorm(d, elementwise_affine=False)
-        self.attn = nn.MultiheadAttention(d, n_head, batch_first=True)
+        self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
         self.ada = nn.Linear(d, 6 * d)   # shift, scale, gate for the attention and the MLP
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x, c, cond, cond_pad):
-        s1, g1, b1, s2, g2, b2 = self.ada(F.silu(c))[:, None].chunk(6, dim=2)  # each (B, 1, d)
+    def heads(self, t):
+        B, T, d = t.shape
+        return t.view(B, T, self.n_head, d // self.n_head).transpose(1, 2)   # (B, nh, T, hs)
+
+    def keys_values(self, src):
+        """(B, T, d) -> keys and values (B, nh, T, hs) each: of the VLM states in a cross block, of x in a self block."""
+        k, v = self.kv(src).chunk(2, dim=2)
+        return self.heads(k), self.heads(v)
+
+    def forward(self, x, mod, kv=None, mask=None):
+        """x (B, N, d); mod (B or 1, 1, 6d) the timestep's adaLN parameters; kv, mask (B, 1, 1, T): a cross block's
+        keys and values of the VLM states and where they are not padding (None: no padding)."""
+        B, N, d = x.shape
+        s1, g1, b1, s2, g2, b2 = mod.chunk(6, dim=2)                         # each (B or 1, 1, d)
         h = self.ln1(x) * (1 + s1) + b1
-        if self.cross:   # padding of the VLM sequence is masked (the official code attends to it)
-            h = self.attn(h, cond, cond, key_padding_mask=cond_pad, need_weights=False)[0]
-        else:
-            h = self.attn(h, h, h, need_weights=False)[0]
-        x = x + (1 + g1) * h
+        k, v = kv if self.cross else self.keys_values(h)
+        y = F.scaled_dot_product_attention(self.heads(self.q(h)), k, v, attn_mask=mask if self.cross else None)
+        x = x + (1 + g1) * self.out(y.transpose(1, 2).reshape(B, N, d))
         return x + (1 + g2) * self.mlp(self.ln2(x) * (1 + s2) + b2)
 
 
 class ActionExpert(nn.Module):
-    """v_theta(a_tau, tau | h): inputs [state, future tokens, noised chunk] -> velocity of the chunk (B, H, D)."""
+    """v_theta(a_tau, tau | h): inputs [state, future tokens, noised chunk] -> velocity of the chunk (B, H, D).
+
+    The work splits by what it depends on: `context` (the VLM states and the robot state: once per action chunk),
+    `timestep` (tau: once per Euler step, or once for all of them) and `velocity` (the noised chunk: every step)."""
 
     def __init__(self, cfg: DiTConfig):
         super().__init__()
@@ -644,16 +662,45 @@ class ActionExpert(nn.Module):
         self.ln_out = nn.LayerNorm(d, elementwise_affine=False)
         self.out = nn.Linear(d, cfg.action_dim)
 
+    def context(self, state, cond, cond_pad):
+        """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
+        of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding)."""
+        B, n_pre = state.shape[0], 1 + self.cfg.n_future
+        pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
+        cond = self.cond_proj(cond)                                           # (B, T, d)
+        kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
+        # padding of the VLM sequence is masked (the official code attends to it); without padding (one observation at
+        # inference) attention needs no mask at all, which is the faster kernel
+        mask = ~cond_pad[:, None, None] if cond_pad.any() else None           # (B, 1, 1, T)
+        return pre, kvs, mask
+
+    def timestep(self, tau):
+        """tau (B,) -> every block's adaLN shift, scale and gate: (n_layer, B, 1, 6d)."""
+        c = F.silu(self.time_mlp(timestep_embedding(tau, self.cfg.d_model)))   # (B, d)
+        return torch.stack([blk.ada(c)[:, None] for blk in self.blocks])
+
+    def velocity(self, a_tau, mods, ctx):
+        pre, kvs, mask = ctx
+        x = torch.cat([pre, self.action_in(a_tau) + self.pos[pre.shape[1]:]], 1)   # (B, 1 + nf + H, d)
+        for blk, mod, kv in zip(self.blocks, mods, kvs):
+            x = blk(x, mod, kv, mask)
+        return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
+
     def forward(self, a_tau, tau, state, cond, cond_pad):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
-        B = a_tau.shape[0]
-        x = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1), self.action_in(a_tau)], 1)
-        x = x + self.pos                                                        # (B, 1 + nf + H, d)
-        c = self.time_mlp(timestep_embedding(tau, self.cfg.d_model))          # (B, d)
-        cond = self.cond_proj(cond)
-        for blk in self.blocks:
-            x = blk(x, c, cond, cond_pad)
-        return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
+        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad))
+
+    def sample(self, noise, state, cond, cond_pad, steps=None):
+        """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
+        that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus."""
+        steps = steps or self.cfg.flow_steps
+        ctx = self.context(state, cond, cond_pad)
+        a, dt = noise, 1.0 / steps
+        taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
+        mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
+        for i in range(steps):
+            a = a + dt * self.velocity(a, mods[:, i:i + 1], ctx)
+        return a
 
 
 def sample_tau(n, dist, device=None):
@@ -766,7 +813,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = torch.randn(1, *action_shape, generator=generator).to(image.device)   # generator: a CPU one
-        out["actions"] = euler_sample(lambda a, t: dit(a, t, state, cond, pad), noise, dit.cfg.flow_steps)[0]
+        out["actions"] = dit.sample(noise, state, cond, pad)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

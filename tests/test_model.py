@@ -187,6 +187,28 @@ def test_dit_learns_a_toy_conditional_distribution():
     assert err_right < 0.3 and err_right < 0.25 * err_wrong
 
 
+def test_dit_sampler_with_per_chunk_caches_matches_plain_euler_steps():
+    """ActionExpert.sample computes the cross-attention keys/values of the VLM states and the adaLN parameters of
+    the Euler taus once per chunk: it must give what calling the full DiT at every step gives, and padding (here
+    holding garbage, and different per row) must not matter."""
+    torch.manual_seed(0)
+    dit = ActionExpert(DiTConfig(d_cond=8, d_model=32, n_layer=4, n_head=2, action_dim=2, horizon=4, state_dim=2,
+                                 n_future=2)).eval()
+    with torch.no_grad():
+        for blk in dit.blocks:                        # adaLN starts at zero: make the timestep matter
+            blk.ada.weight.normal_(0, 0.1)
+        cond, state, noise = torch.randn(3, 6, 8), torch.randn(3, 2), torch.randn(3, 4, 2)
+        pad = torch.zeros(3, 6, dtype=torch.bool)
+        pad[1, 4:], pad[2, 1:] = True, True
+        for steps in (1, 3, 4):
+            plain = euler_sample(lambda a, t: dit(a, t, state, cond, pad), noise, steps)
+            assert torch.allclose(dit.sample(noise, state, cond, pad, steps), plain, atol=1e-6)
+        garbage = cond.masked_fill(pad[:, :, None], 100.0)
+        assert torch.allclose(dit.sample(noise, state, garbage, pad), dit.sample(noise, state, cond, pad), atol=1e-6)
+        one = dit.sample(noise[1:2], state[1:2], cond[1:2, :4], pad[1:2, :4])   # row 1 without its padding
+        assert torch.allclose(one, dit.sample(noise, state, cond, pad)[1:2], atol=1e-6)
+
+
 def test_kv_cached_generation_matches_the_training_forward():
     """Inference (one token or block per pass, KV cache, latents fed back) sees exactly what training computes."""
     from model import Generator
