@@ -10,6 +10,7 @@ saw (data.EVAL_SEED_START and up).
     python eval.py --pipeline --quick      # the same end to end in about 2 minutes (what the smoke test runs)
     python eval.py --ckpt runs/stage3/ckpt.pt --suite single --episodes 100     # one success rate
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs
+    python eval.py --bench-model           # training steps, the parts of one action chunk, every mode (untrained)
 """
 import functools
 import re
@@ -28,8 +29,8 @@ import torch
 
 import data
 import sim
-from model import (IMG_NEXT, THINK, TEXT, ActionExpert, DiTConfig, build_model, generate, load_checkpoint,
-                   load_tokenizers, loc_value, LOC_WORDS)
+from model import (IMG_NEXT, THINK, TEXT, ActionExpert, DiTConfig, Generator, ModelConfig, build_model, count_params,
+                   generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses, LOC_WORDS)
 from stage1_explicit import image_reliance, parse_config
 
 HOLDOUT = sim.HOLDOUT
@@ -221,6 +222,104 @@ def latency(policies, n_calls=50, seed=0, threads=None):
         out[name] = {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
                      "n": len(times), "threads": threads or torch.get_num_threads()}
     return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Model benchmark: training steps and one action chunk per mode, untrained weights (python eval.py --bench-model)
+# ----------------------------------------------------------------------------------------------------------------
+def _median_ms(fn, n):
+    fn()                                                       # warm-up
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
+    """What one action chunk at batch 1 is made of: median ms per part over `rounds` rounds (after a warm-up), every
+    part timed once per round so that a busy machine slows all of them alike."""
+    times, n_next = {}, model.cfg.n_img_next
+    instr, taus = torch.tensor([list(prompt)]), torch.arange(dit.cfg.flow_steps) / dit.cfg.flow_steps
+    noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times.setdefault(name, []).append(1000 * (time.perf_counter() - t0))
+        return out
+    with torch.inference_mode():
+        for r in range(rounds + 1):
+            if r == 1:
+                times.clear()                                  # round 0 was the warm-up
+            timed("vision encoder (FiLM GRU, 4 convs, projector)", lambda: model.vision(image, instr))
+            g = timed("first pass: vision encoder + image, state and prompt tokens",
+                      lambda: Generator(model, image, state, list(prompt) + [tok.start_think_id], len(prompt)))
+            for _ in range(2):
+                timed("one thinking pass (x2)", lambda: g.think(1))
+            timed("last thinking pass + <|end_of_thinking|> + 16 img_next", lambda: g.feed(
+                [tok.think_id, tok.end_think_id] + [tok.img_next_id] * n_next, [THINK, TEXT] + [IMG_NEXT] * n_next,
+                latent_first=True))
+            cond, pad = g.condition()
+            ctx = timed("DiT context, once per chunk (state token, cond_proj, cross k/v)",
+                        lambda: dit.context(state, cond, pad))
+            mods = timed("DiT adaLN of the 4 taus, once per chunk", lambda: dit.timestep(taus))
+            for i in range(dit.cfg.flow_steps):
+                timed("DiT velocity, one Euler step (x4)", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
+            g = Generator(model, image, state, prompt)
+            for _ in range(n_cot):
+                timed("explicit: one CoT token pass (argmax + feed)", lambda: g.feed([int(g.logits().argmax())], [TEXT]))
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2):
+    """Forward+backward of a Stage I and a Stage II (k = 3) batch, the parts of one action chunk, and one action chunk
+    per inference mode (the modes interleaved, call by call, on the same observation).
+    The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
+    and FAST decoding for its mean FAST length: the real token counts of a trained model."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    tok, fast = data.build_tokenizers(data_path)
+    model = build_model(ModelConfig(vocab_size=tok.vocab_size))
+    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model))
+    raw = data.load_dataset(data_path)
+    idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
+    res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
+    for name, mode in (("stage1", "stage1"), ("stage2_k3", ("stage2", 3))):
+        ds = data.SequenceDataset(raw, tok, fast, mode=mode)
+        batch = ds.batch(idx % len(ds))
+        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
+
+        def step():
+            model.zero_grad(set_to_none=True)
+            out = vlm_losses(model, batch)
+            (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
+        res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
+    res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
+    ds1 = data.SequenceDataset(raw, tok, fast, mode="stage1")
+    b = ds1.batch(np.arange(min(256, len(ds1))))
+    n_cot = int(b["cot_mask"].sum(1).float().mean()) - 1      # minus the end-of-CoT <img_next> target
+    n_act = int(b["act_mask"].sum(1).float().mean()) - 1      # minus EOS
+    res.update(mean_cot_tokens=n_cot, mean_fast_tokens=n_act)
+    model.eval(), dit.eval()
+    prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
+    image, state = b["image"][:1], b["state"][:1]
+    res.update({f"part: {k}": v for k, v in chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, n).items()})
+    modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
+             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
+    times = {name: [] for name in modes}
+    for i in range(n_calls + 1):
+        for name, kw in modes.items():
+            t0 = time.perf_counter()
+            generate(model, tok, image, state, prompt, **kw)
+            if i:                                              # call 0 is the warm-up
+                times[name].append(1000 * (time.perf_counter() - t0))
+    for name, t in times.items():
+        res[f"{name}_ms"], res[f"{name}_p90_ms"] = float(np.median(t)), float(np.percentile(t, 90))
+    res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
+    res["n_calls"] = n_calls
+    return res
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -745,7 +844,12 @@ class Args:
     latency: bool = False
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50
-    """calls per mode for --latency"""
+    """calls per mode for --latency and --bench-model"""
+    bench_model: bool = False
+    """time the model on this machine, untrained weights on real sequences of --bench-data: forward + backward of a
+    Stage I and a Stage II (k = 3) batch of 32, the parts of one action chunk, one chunk per inference mode"""
+    bench_data: str = "data/single.npz"
+    """dataset file from data.py for --bench-model"""
     seed: int = 0
     """offset of the evaluation seeds"""
     threads: int = 2
@@ -765,6 +869,12 @@ def main(argv=None):
         for name, r in lat.items():
             print(f"{name}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms over {r['n']} calls")
         return lat
+    if args.bench_model:
+        print(f"python eval.py --bench-model --bench-data {args.bench_data} --threads {args.threads}  ({machine_line()})")
+        res = bench_model(args.bench_data, n_calls=args.latency_calls, threads=args.threads)
+        for k, v in res.items():
+            print(f"  {k}: {v:.2f}" if isinstance(v, float) else f"  {k}: {v}")
+        return res
     perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")

@@ -12,14 +12,12 @@ section "Model Architecture" and "Training Procedures". This one file holds, in 
   6. generation in three modes: explicit CoT, latent thinking, no CoT;
   7. checkpoints that load with torch.load(weights_only=True).
 
-The tokenizers (text and FAST) come first; data.py builds the batches this file consumes.
-`python model.py --bench` times training steps and inference on this machine.
+The tokenizers (text and FAST) come first; data.py builds the batches this file consumes. This file imports nothing
+of the project; `python eval.py --bench-model` times its training steps and inference on this machine.
 """
-import argparse
 import math
 import os
 import re
-import time
 import warnings
 from collections import Counter
 from dataclasses import dataclass
@@ -878,74 +876,3 @@ def load_tokenizers(ck):
 
 def count_params(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Benchmark: python model.py --bench [--data data/single.npz]
-# ----------------------------------------------------------------------------------------------------------------
-def _median_ms(fn, n):
-    fn()                                                       # warm-up
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1000 * (time.perf_counter() - t0))
-    return float(np.median(times))
-
-
-def bench(data_path, batch_size=32, n=10, threads=2):
-    """Forward+backward of a Stage I and a Stage II (k = 3) batch, and one action chunk in latent and explicit mode.
-    The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
-    and FAST decoding for its mean FAST length: the real token counts of a trained model."""
-    import data  # data.py imports this file for the tokenizers, so import it here
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    tok, fast = data.build_tokenizers(data_path)
-    model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size))
-    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model))
-    raw = data.load_dataset(data_path)
-    idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
-    res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
-    for name, mode in (("stage1", "stage1"), ("stage2_k3", ("stage2", 3))):
-        ds = data.SequenceDataset(raw, tok, fast, mode=mode)
-        batch = ds.batch(idx % len(ds))
-        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
-
-        def step():
-            model.zero_grad(set_to_none=True)
-            out = vlm_losses(model, batch)
-            (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
-        res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
-    res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
-    ds1 = data.SequenceDataset(raw, tok, fast, mode="stage1")
-    b = ds1.batch(np.arange(min(256, len(ds1))))
-    n_cot = int(b["cot_mask"].sum(1).float().mean()) - 1      # minus the end-of-CoT <img_next> target
-    n_act = int(b["act_mask"].sum(1).float().mean()) - 1      # minus EOS
-    res.update(mean_cot_tokens=n_cot, mean_fast_tokens=n_act)
-    model.eval()
-    prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
-    image, state = b["image"][:1], b["state"][:1]
-    modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
-             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
-    for name, kw in modes.items():
-        res[f"{name}_ms"] = _median_ms(lambda: generate(model, tok, image, state, prompt, **kw), 3 * n)
-    res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
-    return res
-
-
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(description="time the model's training steps and inference on this machine")
-    p.add_argument("--bench", action="store_true", help="run the benchmark")
-    p.add_argument("--data", default="data/single.npz", help="dataset file from data.py (for real sequences)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    a = p.parse_args()
-    if not a.bench:
-        p.print_help()
-    else:
-        import platform
-        print(f"python model.py --bench --data {a.data} --threads {a.threads}  "
-              f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__})")
-        for k, v in bench(a.data, threads=a.threads).items():
-            print(f"  {k}: {v:.2f}" if isinstance(v, float) else f"  {k}: {v}")
