@@ -632,12 +632,12 @@ class DiTBlock(nn.Module):
         """x (B, N, d); mod (B or 1, 1, 6d) the timestep's adaLN parameters; kv, mask (B, 1, 1, T): a cross block's
         keys and values of the VLM states and where they are not padding (None: no padding)."""
         B, N, d = x.shape
-        s1, g1, b1, s2, g2, b2 = mod.chunk(6, dim=2)                         # each (B or 1, 1, d)
-        h = self.ln1(x) * (1 + s1) + b1
+        s1, g1, b1, s2, g2, b2 = mod.chunk(6, dim=2)          # each (B or 1, 1, d); scales and gates are 1 + ada
+        h = torch.addcmul(b1, self.ln1(x), s1)                 # = ln1(x) * s1 + b1 in one op (batch 1: ops cost)
         k, v = kv if self.cross else self.keys_values(h)
         y = F.scaled_dot_product_attention(self.heads(self.q(h)), k, v, attn_mask=mask if self.cross else None)
-        x = x + (1 + g1) * self.out(y.transpose(1, 2).reshape(B, N, d))
-        return x + (1 + g2) * self.mlp(self.ln2(x) * (1 + s2) + b2)
+        x = torch.addcmul(x, g1, self.out(y.transpose(1, 2).reshape(B, N, d)))
+        return torch.addcmul(x, g2, self.mlp(torch.addcmul(b2, self.ln2(x), s2)))
 
 
 class ActionExpert(nn.Module):
@@ -659,6 +659,9 @@ class ActionExpert(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(d, cfg.n_head, cross=(i % 2 == 0)) for i in range(cfg.n_layer)])
         self.ln_out = nn.LayerNorm(d, elementwise_affine=False)
         self.out = nn.Linear(d, cfg.action_dim)
+        # adaLN's (scale, gate, shift) x 2 as (1 + ada output) for scales and gates: zero-initialised ada = identity
+        one = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 0.0]).repeat_interleave(d)
+        self.register_buffer("ada_one", one, persistent=False)
 
     def context(self, state, cond, cond_pad):
         """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
@@ -673,9 +676,9 @@ class ActionExpert(nn.Module):
         return pre, kvs, mask
 
     def timestep(self, tau):
-        """tau (B,) -> every block's adaLN shift, scale and gate: (n_layer, B, 1, 6d)."""
+        """tau (B,) -> every block's adaLN scale, gate and shift (attention, then MLP): (n_layer, B, 1, 6d)."""
         c = F.silu(self.time_mlp(timestep_embedding(tau, self.cfg.d_model)))   # (B, d)
-        return torch.stack([blk.ada(c)[:, None] for blk in self.blocks])
+        return torch.stack([blk.ada(c)[:, None] for blk in self.blocks]) + self.ada_one
 
     def velocity(self, a_tau, mods, ctx):
         pre, kvs, mask = ctx
