@@ -12,14 +12,12 @@ section "Model Architecture" and "Training Procedures". This one file holds, in 
   6. generation in three modes: explicit CoT, latent thinking, no CoT;
   7. checkpoints that load with torch.load(weights_only=True).
 
-The tokenizers (text and FAST) come first; data.py builds the batches this file consumes.
-`python model.py --bench` times training steps and inference on this machine.
+The tokenizers (text and FAST) come first; data.py builds the batches this file consumes. This file imports nothing
+of the project; `python eval.py --bench-model` times its training steps and inference on this machine.
 """
-import argparse
 import math
 import os
 import re
-import time
 import warnings
 from collections import Counter
 from dataclasses import dataclass
@@ -350,9 +348,11 @@ class InstructionFiLM(nn.Module):
             nn.init.zeros_(h.bias)
 
     def forward(self, instr):
-        lengths = (instr != 0).sum(1).clamp(min=1).cpu()                      # pad id is 0
-        packed = nn.utils.rnn.pack_padded_sequence(self.emb(instr), lengths, batch_first=True, enforce_sorted=False)
-        e = self.gru(packed)[1][0]                                             # (B, d_instr): the last hidden state
+        lengths = (instr != 0).sum(1).clamp(min=1)                            # pad id is 0
+        x = self.emb(instr)
+        if bool((lengths < instr.shape[1]).any()):   # padded rows: pack, so the GRU stops at each row's last word
+            x = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        e = self.gru(x)[1][0]                                                  # (B, d_instr): the last hidden state
         return [h(e)[:, :, None, None].chunk(2, dim=1) for h in self.heads]   # [(gamma, beta) each (B, c, 1, 1)]
 
 
@@ -638,32 +638,48 @@ def timestep_embedding(tau, dim):
 
 
 class DiTBlock(nn.Module):
-    """Adaptive-layer-norm block: attention (cross to the VLM states, or self) then MLP, gated by the timestep."""
+    """Adaptive-layer-norm block: attention (cross to the VLM states, or self) then MLP, gated by the timestep.
+
+    q, k, v are plain Linear layers (not nn.MultiheadAttention) so that a cross block's keys and values of the VLM
+    states can be computed once per action chunk and reused by every Euler step (ActionExpert.sample)."""
 
     def __init__(self, d, n_head, cross):
         super().__init__()
-        self.cross = cross
+        self.cross, self.n_head = cross, n_head
         self.ln1 = nn.LayerNorm(d, elementwise_affine=False)
         self.ln2 = nn.LayerNorm(d, elementwise_affine=False)
-        self.attn = nn.MultiheadAttention(d, n_head, batch_first=True)
+        self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
         self.ada = nn.Linear(d, 6 * d)   # shift, scale, gate for the attention and the MLP
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x, c, cond, cond_pad):
-        s1, g1, b1, s2, g2, b2 = self.ada(F.silu(c))[:, None].chunk(6, dim=2)  # each (B, 1, d)
-        h = self.ln1(x) * (1 + s1) + b1
-        if self.cross:   # padding of the VLM sequence is masked (the official code attends to it)
-            h = self.attn(h, cond, cond, key_padding_mask=cond_pad, need_weights=False)[0]
-        else:
-            h = self.attn(h, h, h, need_weights=False)[0]
-        x = x + (1 + g1) * h
-        return x + (1 + g2) * self.mlp(self.ln2(x) * (1 + s2) + b2)
+    def heads(self, t):
+        B, T, d = t.shape
+        return t.view(B, T, self.n_head, d // self.n_head).transpose(1, 2)   # (B, nh, T, hs)
+
+    def keys_values(self, src):
+        """(B, T, d) -> keys and values (B, nh, T, hs) each: of the VLM states in a cross block, of x in a self block."""
+        k, v = self.kv(src).chunk(2, dim=2)
+        return self.heads(k), self.heads(v)
+
+    def forward(self, x, mod, kv=None, mask=None):
+        """x (B, N, d); mod (B or 1, 1, 6d) the timestep's adaLN parameters; kv, mask (B, 1, 1, T): a cross block's
+        keys and values of the VLM states and where they are not padding (None: no padding)."""
+        B, N, d = x.shape
+        s1, g1, b1, s2, g2, b2 = mod.chunk(6, dim=2)          # each (B or 1, 1, d); scales and gates are 1 + ada
+        h = torch.addcmul(b1, self.ln1(x), s1)                 # = ln1(x) * s1 + b1 in one op (batch 1: ops cost)
+        k, v = kv if self.cross else self.keys_values(h)
+        y = F.scaled_dot_product_attention(self.heads(self.q(h)), k, v, attn_mask=mask if self.cross else None)
+        x = torch.addcmul(x, g1, self.out(y.transpose(1, 2).reshape(B, N, d)))
+        return torch.addcmul(x, g2, self.mlp(torch.addcmul(b2, self.ln2(x), s2)))
 
 
 class ActionExpert(nn.Module):
-    """v_theta(a_tau, tau | h): inputs [state, future tokens, noised chunk] -> velocity of the chunk (B, H, D)."""
+    """v_theta(a_tau, tau | h): inputs [state, future tokens, noised chunk] -> velocity of the chunk (B, H, D).
+
+    The work splits by what it depends on: `context` (the VLM states and the robot state: once per action chunk),
+    `timestep` (tau: once per Euler step, or once for all of them) and `velocity` (the noised chunk: every step)."""
 
     def __init__(self, cfg: DiTConfig):
         super().__init__()
@@ -678,18 +694,50 @@ class ActionExpert(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(d, cfg.n_head, cross=(i % 2 == 0)) for i in range(cfg.n_layer)])
         self.ln_out = nn.LayerNorm(d, elementwise_affine=False)
         self.out = nn.Linear(d, cfg.action_dim)
+        # adaLN's (scale, gate, shift) x 2 as (1 + ada output) for scales and gates: zero-initialised ada = identity
+        one = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 0.0]).repeat_interleave(d)
+        self.register_buffer("ada_one", one, persistent=False)
+
+    def context(self, state, cond, cond_pad):
+        """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
+        of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding)."""
+        B, n_pre = state.shape[0], 1 + self.cfg.n_future
+        state = state[:, list(self.cfg.state_cols)]                           # (B, S): z and opening by default
+        pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
+        cond = self.cond_proj(cond)                                           # (B, T, d)
+        kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
+        # padding of the VLM sequence is masked (the official code attends to it); without padding (one observation at
+        # inference) attention needs no mask at all, which is the faster kernel
+        mask = ~cond_pad[:, None, None] if cond_pad.any() else None           # (B, 1, 1, T)
+        return pre, kvs, mask
+
+    def timestep(self, tau):
+        """tau (B,) -> every block's adaLN scale, gate and shift (attention, then MLP): (n_layer, B, 1, 6d)."""
+        c = F.silu(self.time_mlp(timestep_embedding(tau, self.cfg.d_model)))   # (B, d)
+        return torch.stack([blk.ada(c)[:, None] for blk in self.blocks]) + self.ada_one
+
+    def velocity(self, a_tau, mods, ctx):
+        pre, kvs, mask = ctx
+        x = torch.cat([pre, self.action_in(a_tau) + self.pos[pre.shape[1]:]], 1)   # (B, 1 + nf + H, d)
+        for blk, mod, kv in zip(self.blocks, mods, kvs):
+            x = blk(x, mod, kv, mask)
+        return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
 
     def forward(self, a_tau, tau, state, cond, cond_pad):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
-        B = a_tau.shape[0]
-        state = state[:, list(self.cfg.state_cols)]                             # (B, S)
-        x = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1), self.action_in(a_tau)], 1)
-        x = x + self.pos                                                        # (B, 1 + nf + H, d)
-        c = self.time_mlp(timestep_embedding(tau, self.cfg.d_model))          # (B, d)
-        cond = self.cond_proj(cond)
-        for blk in self.blocks:
-            x = blk(x, c, cond, cond_pad)
-        return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
+        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad))
+
+    def sample(self, noise, state, cond, cond_pad, steps=None):
+        """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
+        that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus."""
+        steps = steps or self.cfg.flow_steps
+        ctx = self.context(state, cond, cond_pad)
+        a, dt = noise, 1.0 / steps
+        taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
+        mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
+        for i in range(steps):
+            a = a + dt * self.velocity(a, mods[:, i:i + 1], ctx)
+        return a
 
 
 def sample_tau(n, dist, device=None):
@@ -802,7 +850,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = torch.randn(1, *action_shape, generator=generator).to(image.device)   # generator: a CPU one
-        out["actions"] = euler_sample(lambda a, t: dit(a, t, state, cond, pad), noise, dit.cfg.flow_steps)[0]
+        out["actions"] = dit.sample(noise, state, cond, pad)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0
@@ -867,74 +915,3 @@ def load_tokenizers(ck):
 
 def count_params(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Benchmark: python model.py --bench [--data data/single.npz]
-# ----------------------------------------------------------------------------------------------------------------
-def _median_ms(fn, n):
-    fn()                                                       # warm-up
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1000 * (time.perf_counter() - t0))
-    return float(np.median(times))
-
-
-def bench(data_path, batch_size=32, n=10, threads=2):
-    """Forward+backward of a Stage I and a Stage II (k = 3) batch, and one action chunk in latent and explicit mode.
-    The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
-    and FAST decoding for its mean FAST length: the real token counts of a trained model."""
-    import data  # data.py imports this file for the tokenizers, so import it here
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    tok, fast = data.build_tokenizers(data_path)
-    model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size))
-    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model))
-    raw = data.load_dataset(data_path)
-    idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
-    res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
-    for name, mode in (("stage1", "stage1"), ("stage2_k3", ("stage2", 3))):
-        ds = data.SequenceDataset(raw, tok, fast, mode=mode)
-        batch = ds.batch(idx % len(ds))
-        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
-
-        def step():
-            model.zero_grad(set_to_none=True)
-            out = vlm_losses(model, batch)
-            (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
-        res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
-    res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
-    ds1 = data.SequenceDataset(raw, tok, fast, mode="stage1")
-    b = ds1.batch(np.arange(min(256, len(ds1))))
-    n_cot = int(b["cot_mask"].sum(1).float().mean()) - 1      # minus the end-of-CoT <img_next> target
-    n_act = int(b["act_mask"].sum(1).float().mean()) - 1      # minus EOS
-    res.update(mean_cot_tokens=n_cot, mean_fast_tokens=n_act)
-    model.eval()
-    prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
-    image, state = b["image"][:1], b["state"][:1]
-    modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
-             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
-    for name, kw in modes.items():
-        res[f"{name}_ms"] = _median_ms(lambda: generate(model, tok, image, state, prompt, **kw), 3 * n)
-    res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
-    return res
-
-
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(description="time the model's training steps and inference on this machine")
-    p.add_argument("--bench", action="store_true", help="run the benchmark")
-    p.add_argument("--data", default="data/single.npz", help="dataset file from data.py (for real sequences)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    a = p.parse_args()
-    if not a.bench:
-        p.print_help()
-    else:
-        import platform
-        print(f"python model.py --bench --data {a.data} --threads {a.threads}  "
-              f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__})")
-        for k, v in bench(a.data, threads=a.threads).items():
-            print(f"  {k}: {v:.2f}" if isinstance(v, float) else f"  {k}: {v}")
