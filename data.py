@@ -375,6 +375,8 @@ def part_texts(d):
 # ----------------------------------------------------------------------------------------------------------------
 QUESTIONS = ("where is the {}", "find the {}")
 QA_SEED_START = 500_000     # fresh grounding scenes: training seeds, far from the demos' and below the evaluation's
+QA_BLOCK = 50_000           # scenes per block of seeds (Stage I's 3000 steps use 12,000)
+QA_STAGE2_BLOCK = 5
 THING_NAMES = [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES] + \
               [f"{c} {k}" for c in sim.CONTAINER_COLOURS for k in sim.KINDS]
 
@@ -385,11 +387,13 @@ class GroundingQuestions:
     about, so nothing but the named thing's pixels can answer them: they break the gripper-follows-target
     correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice."""
 
-    def __init__(self, tok, seed=0, horizon=HORIZON):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON):
+        """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
+        so that no two users of the questions see the same scenes; seed: the choice of questions."""
         self.tok, self.horizon = tok, horizon
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
-        self.rng = np.random.default_rng([seed, 11])
-        self.next_seed = QA_SEED_START + 1000 * seed
+        self.rng = np.random.default_rng([block, seed, 11])
+        self.next_seed = QA_SEED_START + QA_BLOCK * block
 
     def scene(self, n_questions):
         """One fresh scene and up to n_questions samples about different things in it."""

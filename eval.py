@@ -553,7 +553,7 @@ class Budget:
     single_episodes: int = 600      # demonstrations (data.py)
     long_episodes: int = 150
     s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
-    s2: int = 500                   # Stage II steps per sub-stage
+    s2: int = 400                   # Stage II steps per sub-stage
     s3: int = 2000                  # Stage III steps
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
@@ -584,7 +584,9 @@ class Timer:
         t0 = time.time()
         out = fn(*a, **kw)
         self.times[name] = time.time() - t0
-        print(f"=== {name}: {self.times[name]:.0f} s (total {time.time() - self.t0:.0f} s) ===", flush=True)
+        total = time.time() - self.t0
+        print(f"=== {name}: {self.times[name]:.0f} s (total {total / 60:.1f} min, {max(0, 60 - total / 60):.1f} min left "
+              f"of the 60-minute budget) ===", flush=True)
         return out
 
 

@@ -119,7 +119,7 @@ class Args(TrainArgs):
     """condition the conv net on the instruction (FiLM); --no-film: late fusion in the transformer only (ablation)"""
 
 
-QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5)
+QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5, qa_batch=4)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -359,7 +359,7 @@ def image_reliance(ck, dataset, n=128, seed=0):
     shuffled across the batch (instruction, state and CoT text kept): L_cot, each CoT part's share (L_subtask, L_bbox,
     L_reasoning) and L_act_dis. Equal numbers mean the image is ignored; a loss that rises with shuffled images is one
     the image answers. ck: a checkpoint path or dict, or a (model, tok, fast, data_config) tuple (Stage I's log);
-    dataset: a path or a loaded dataset."""
+    dataset: a path, a loaded dataset, or a data.GroundingQuestions (then n questions about fresh scenes)."""
     if isinstance(ck, tuple):
         model, tok, fast, dcfg = ck
     else:
@@ -367,9 +367,12 @@ def image_reliance(ck, dataset, n=128, seed=0):
         model, (tok, fast), dcfg = build_model(ck), load_tokenizers(ck), ck["data_config"]
     was_training = model.training
     model.eval()
-    d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
-    ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"])
-    b = ds.batch(np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False))
+    if isinstance(dataset, data.GroundingQuestions):     # questions about fresh scenes: nothing to memorise
+        b = dataset.batch(n)
+    else:
+        d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
+        ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"])
+        b = ds.batch(np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False))
     b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
     own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))
     model.train(was_training)
@@ -403,7 +406,7 @@ def main(argv=None):
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps)
-    questions = data.GroundingQuestions(tok, seed=args.seed + start + 1000 * rank()) if args.qa_batch else None
+    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)

@@ -31,7 +31,7 @@ class Args(TrainArgs):
     """the Stage I checkpoint to start from"""
     out: str = "runs/stage2"
     """output folder: ckpt.pt and metrics.jsonl"""
-    steps_per_substage: int = 500
+    steps_per_substage: int = 400
     """steps of each of the three sub-stages (the paper: 2k/2k/2k on LIBERO)"""
     batch_size: int = 16
     """samples per step, summed over the torchrun processes (the paper: 16)"""
@@ -53,7 +53,7 @@ class Args(TrainArgs):
     """update the EMA target every this many steps"""
 
 
-QUICK = dict(steps_per_substage=8, batch_size=8, log_every=4)
+QUICK = dict(steps_per_substage=8, batch_size=8, log_every=4, qa_batch=4)
 N_SUB = 3  # one thinking latent per CoT component: Subtask, BBox, Reasoning
 
 
@@ -79,7 +79,8 @@ def main(argv=None):
     datasets = {k: build_dataset(args.data, "stage1" if k == 0 else ("stage2", k), tok, fast, dcfg)
                 for k in range(N_SUB + 1)}
     rng = np.random.default_rng(args.seed)
-    questions = data.GroundingQuestions(tok, seed=args.seed + 10 * done + 2000 + 1000 * rank()) if args.qa_batch else None
+    questions = data.GroundingQuestions(tok, block=data.QA_STAGE2_BLOCK + rank(), seed=args.seed + done) \
+        if args.qa_batch else None
     total = N_SUB * args.steps_per_substage
     progress = Progress(args.out, total, args.log_every, done * args.steps_per_substage, "stage2 ")
     model.train()

@@ -19,9 +19,9 @@ def test_quick_pipeline_writes_every_table_and_figure(quick_root):
     text = open(os.path.join(quick_root, "results", "summary.md")).read()
     for section in ("## Training", "## Closed-loop success", "## Inference modes and latency", "## Robustness",
                     "## Ablation: forms of CoT supervision", "## CoT supervision vs inference-time reasoning",
-                    "## Latent analysis", "## Rollouts"):
+                    "## Does the policy look at the image?", "## Latent analysis", "## Rollouts"):
         assert section in text, f"summary.md lacks {section}"
-    for png in ("rollouts.png", "latents_pca.png"):
+    for png in ("rollouts.png", "latents_pca.png", "bbox_attention.png"):
         with open(os.path.join(quick_root, "results", png), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     S = json.load(open(os.path.join(quick_root, "results", "summary.json")))["success"]
