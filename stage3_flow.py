@@ -55,8 +55,9 @@ class Args(TrainArgs):
     """Euler steps at inference (official code: 4)"""
     tau_dist: str = "uniform"
     """flow time distribution in training: 'uniform' (paper) or 'beta' (Beta(1.5, 1))"""
-    dit_state: str = "z_opening"
-    """what the DiT reads of the state: 'z_opening' (no x, y: the shortcut of the VLM) or 'full' (GR00T style)"""
+    dit_state: str = "full"
+    """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
+    as the VLM; 1/30), from the same Stage II model"""
 
 
 QUICK = dict(steps=20, batch_size=8, dit_d_model=64, dit_layers=2, log_every=5)
