@@ -265,7 +265,8 @@ def annotate_episode(ep):
 # 3. The dataset file: one .npz, plain arrays only (np.load(..., allow_pickle=False))
 # ----------------------------------------------------------------------------------------------------------------
 PER_STEP = ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos", "object_bboxes",
-            "container_bbox", "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox", "cot_reasoning")
+            "container_bbox", "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox",
+            "cot_reasoning")
 PER_EPISODE = ("seeds", "instructions", "target_names", "container_names")
 
 
@@ -603,7 +604,7 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="dataset file to write (default data/<suite>.npz)")
     p.add_argument("--seed-start", type=int, default=0, help="first training seed (must stay below EVAL_SEED_START)")
     p.add_argument("--dart-noise", type=float, default=0.0,
-                   help="DART: std of the Gaussian noise added to the executed motion (the expert's action is recorded)")
+                   help="DART: std of the Gaussian noise on the executed motion (the expert's action is recorded)")
     p.add_argument("--split", default="train", choices=["train", "all"],
                    help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
     p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")

@@ -585,8 +585,8 @@ class Timer:
         out = fn(*a, **kw)
         self.times[name] = time.time() - t0
         total = time.time() - self.t0
-        print(f"=== {name}: {self.times[name]:.0f} s (total {total / 60:.1f} min, {max(0, 60 - total / 60):.1f} min left "
-              f"of the 60-minute budget) ===", flush=True)
+        print(f"=== {name}: {self.times[name]:.0f} s (total {total / 60:.1f} min, "
+              f"{max(0, 60 - total / 60):.1f} min left of the 60-minute budget) ===", flush=True)
         return out
 
 

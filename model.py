@@ -60,7 +60,8 @@ class TextTokenizer:
     """Word-level tokenizer with a character fallback, plus `n_action` FAST action ids after the text vocabulary.
 
     ids: [0, 7) specials (pad = 0), then printable ASCII characters, the N_LOC location words, then the words seen
-    by `fit`, then the action tokens [action_offset, vocab_size). Special-token strings inside a text are encoded to their ids.
+    by `fit`, then the action tokens [action_offset, vocab_size). Special-token strings inside a text are encoded to
+    their ids.
     """
 
     def __init__(self, words=(), n_action=0):
@@ -325,7 +326,7 @@ GROUND_GRID = 8   # the grounding head's map of the image: 8 x 8 cells of 8 x 8 
 
 
 def cell_coverage(boxes, g):
-    """(..., 4) normalised boxes [x1 y1 x2 y2] -> (..., g, g): the fraction of each cell (row, column) inside the box."""
+    """(..., 4) normalised boxes [x1 y1 x2 y2] -> (..., g, g): the share of each cell (row, column) inside the box."""
     edges = torch.arange(g + 1, device=boxes.device, dtype=boxes.dtype) / g
     lo, hi = edges[:-1], edges[1:]
     cover_x = (torch.minimum(hi, boxes[..., 2:3]) - torch.maximum(lo, boxes[..., 0:1])).clamp(min=0) * g   # (..., g)

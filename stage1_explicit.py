@@ -349,7 +349,8 @@ def data_config(args):
 def shuffle_images(batch, seed=0):
     """The batch with its images (current and future) given to other samples: a permutation without fixed points."""
     n = batch["image"].shape[0]
-    perm = (torch.arange(n) + 1 + torch.randint(0, max(n - 1, 1), (1,), generator=torch.Generator().manual_seed(seed))) % n
+    shift = 1 + torch.randint(0, max(n - 1, 1), (1,), generator=torch.Generator().manual_seed(seed))   # 1 .. n-1
+    perm = (torch.arange(n) + shift) % n
     return {**batch, "image": batch["image"][perm], "image_next": batch["image_next"][perm]}
 
 
