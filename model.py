@@ -343,10 +343,7 @@ class InstructionFiLM(nn.Module):
         super().__init__()
         self.emb = nn.Embedding(cfg.vocab_size, cfg.d_instr)
         self.gru = nn.GRU(cfg.d_instr, cfg.d_instr, batch_first=True)
-        self.heads = nn.ModuleList([nn.Linear(cfg.d_instr, 2 * c) for c in widths])
-        for h in self.heads:
-            nn.init.zeros_(h.weight)
-            nn.init.zeros_(h.bias)
+        self.heads = nn.ModuleList([nn.Linear(cfg.d_instr, 2 * c) for c in widths])   # zeroed by LaRAVLA's init
 
     def forward(self, instr):
         lengths = (instr != 0).sum(1).clamp(min=1)                            # pad id is 0
@@ -470,6 +467,7 @@ class LaRAVLA(nn.Module):
             nn.init.normal_(self.vision.film.emb.weight, std=1.0)
             for h in self.vision.film.heads:
                 nn.init.zeros_(h.weight)
+                nn.init.zeros_(h.bias)
         self.vision_ema.load_state_dict(self.vision.state_dict())   # after the init: the target starts equal
 
     @staticmethod

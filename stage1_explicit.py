@@ -384,6 +384,16 @@ def image_reliance(ck, dataset, n=128, seed=0):
 # ----------------------------------------------------------------------------------------------------------------
 # Stage I
 # ----------------------------------------------------------------------------------------------------------------
+def question_loss(model, questions, args, device, terms):
+    """L_qa + w_ground * L_ground on a batch of grounding questions (Stages I and II co-train on them, as VLAs on VQA);
+    puts L_qa into `terms` for the log. 0 when the questions are switched off (--qa-batch 0)."""
+    if questions is None:
+        return 0.0
+    qa = vlm_losses(model, to_device(questions.batch(args.qa_batch // world_size()), device))
+    terms["L_qa"] = qa["L_cot"]
+    return qa["L_cot"] + args.w_ground * qa["L_ground"]
+
+
 def stage1_mode(args):
     if args.cot not in ("explicit", "none"):
         raise SystemExit(f"--cot {args.cot!r}: use 'explicit' or 'none'")
@@ -417,10 +427,7 @@ def main(argv=None):
     def loss_fn(step):
         terms = vlm_losses(model, to_device(sample(), device))
         loss = terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"] + args.w_ground * terms["L_ground"]
-        if questions is not None:
-            qa = vlm_losses(model, to_device(questions.batch(args.qa_batch // world_size()), device))
-            terms["L_qa"] = qa["L_cot"]
-            loss = loss + qa["L_cot"] + args.w_ground * qa["L_ground"]
+        loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 
     def after_step(step):

@@ -22,7 +22,7 @@ import numpy as np
 import data
 from model import build_model, load_checkpoint, load_tokenizers, vlm_losses
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
-                             parse_config, rank, save_on_rank0, setup, to_device, train_steps, world_size)
+                             parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps)
 
 
 @dataclass
@@ -98,10 +98,7 @@ def main(argv=None):
             w_cot = cot_weight(offset + step, total, args.anneal_cot)
             loss = w_cot * terms["L_cot"] + args.w_vis * terms["L_vis"] + terms["L_act_dis"] + \
                 args.w_ground * terms["L_ground"]
-            if questions is not None:     # co-training on grounding questions keeps the encoder grounded
-                qa = vlm_losses(model, to_device(questions.batch(args.qa_batch // world_size()), device))
-                terms["L_qa"] = qa["L_cot"]
-                loss = loss + qa["L_cot"] + args.w_ground * qa["L_ground"]
+            loss = loss + question_loss(model, questions, args, device, terms)   # keeps the encoder grounded
             return loss, {**{n: v.item() for n, v in terms.items()}, "w_cot": w_cot, "n_think": j}
 
         def after_step(step):
