@@ -73,6 +73,8 @@ class Policy:
         # "nocot" at inference drops img_next too (paper); a model trained without CoT keeps its own format
         self.img_next = self.dcfg["img_next"] and not (self.mode == "nocot" and trained != "nocot")
         self.exec_horizon, self.device = exec_horizon or EXEC_HORIZON, device
+        if not 1 <= self.exec_horizon <= self.dcfg["horizon"]:
+            raise ValueError(f"exec_horizon {self.exec_horizon}: use 1 .. {self.dcfg['horizon']} (the chunk length)")
         self.gen = torch.Generator(device="cpu").manual_seed(seed)
         self.queue, self.prompt = [], None
 
@@ -162,10 +164,18 @@ def family(task):
     return f"{task.names[task.targets[0]].split()[1]} -> {task.names[task.container].split()[1]}"
 
 
+GRASP_TOL = 0.025        # "reached": the end effector within 2.5 cm of the first target, where the expert holds it
+LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
+
+
 def rollout(policy, env, seed, perturb=None, frames_every=0):
-    """One episode; returns (success, steps, frames, task)."""
+    """One episode; returns (success, steps, frames, task, marks). marks: how far the first target got, from the
+    ground truth: 'reached' (the end effector came within GRASP_TOL of it: where the expert's grasp holds it), 'lifted'
+    (it rose LIFT_Z above its rest), 'success'. They say where the failures happen."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
+    target = env.task.targets[0]
+    rest_z, reached, lifted = env.body_pos(target)[2], False, False
     rng, frames = np.random.default_rng(seed), []
     for t in range(env.max_steps):
         if perturb is not None:
@@ -173,28 +183,42 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         if frames_every and t % frames_every == 0:
             frames.append(obs["image"])
         obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        reached = reached or bool(np.linalg.norm(env.ee_pos() - env.body_pos(target)) < GRASP_TOL)
+        lifted = lifted or bool(env.body_pos(target)[2] > rest_z + LIFT_Z)
         if terminated or truncated:
             break
-    return info["success"], t + 1, frames, info["task"]
+    marks = {"reached": reached, "lifted": lifted, "success": bool(info["success"])}
+    return info["success"], t + 1, frames, info["task"], marks
 
 
 def success_rate(policy, suite="single", episodes=100, split="train", perturb=None, seed_start=None,
                  holdout=HOLDOUT, log_every=0, max_steps=None):
-    """Success over `episodes` evaluation seeds; {'rate', 'ci', 'n', 'families': {family: (k, n)}}."""
+    """Success over `episodes` evaluation seeds; {'rate', 'ci', 'n', 'k', 'families': {family: (k, n)},
+    'funnel': {mark: episodes}} (the marks of rollout(), counted)."""
     seed_start = data.EVAL_SEED_START if seed_start is None else seed_start
     assert seed_start >= data.EVAL_SEED_START, "evaluation seeds must not overlap the training seeds"
     env = sim.PickPlaceEnv(suite=suite, holdout=holdout, split=split, max_steps=max_steps)
-    wins, fams, t0 = 0, {}, time.time()
+    wins, fams, funnel, t0 = 0, {}, {}, time.time()
     for i in range(episodes):
-        ok, _, _, task = rollout(policy, env, seed_start + i, perturb)
+        ok, _, _, task, marks = rollout(policy, env, seed_start + i, perturb)
         wins += ok
         k, n = fams.get(family(task), (0, 0))
         fams[family(task)] = (k + ok, n + 1)
+        for m, v in marks.items():
+            funnel[m] = funnel.get(m, 0) + v
         if log_every and (i + 1) % log_every == 0:
             print(f"  {suite}/{split}: {i + 1}/{episodes} episodes, {wins} successes, "
                   f"{(time.time() - t0) / (i + 1):.2f} s/episode", flush=True)
     env.close()
-    return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams}
+    return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams,
+            "funnel": funnel}
+
+
+def funnel_line(r):
+    """'reached the target 10/30, lifted it 2/30, success 1/30' from success_rate()'s result."""
+    f, n = r["funnel"], r["n"]
+    return (f"reached the target {f['reached']}/{n}, lifted it {f['lifted']}/{n}, "
+            f"success {f['success']}/{n}")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -553,8 +577,8 @@ class Budget:
     single_episodes: int = 600      # demonstrations (data.py)
     long_episodes: int = 150
     s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
-    s2: int = 400                   # Stage II steps per sub-stage
-    s3: int = 2000                  # Stage III steps
+    s2: int = 300                   # Stage II steps per sub-stage
+    s3: int = 6000                  # Stage III steps
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
     eval_holdout: int = 50
@@ -666,7 +690,7 @@ def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps
     rows, captions = [], []
     for seed, suite in zip(seeds, suites):
         env = sim.PickPlaceEnv(suite=suite, max_steps=max_steps)
-        ok, steps, frames, task = rollout(policy, env, seed, frames_every=every)
+        ok, steps, frames, task, _ = rollout(policy, env, seed, frames_every=every)
         env.close()
         rows.append(frames[:max_frames])
         captions.append(f"{suite}, seed {seed}: \"{task.instruction}\" -> {'success' if ok else 'failure'} "
@@ -784,6 +808,11 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
     out += ["Per task family (first target's shape -> container kind), successes / episodes:", "",
             md_table(["family"] + list(S), [(f, *(f"{S[k]['families'].get(f, (0, 0))[0]}/"
                                                  f"{S[k]['families'].get(f, (0, 0))[1]}" for k in S)) for f in fam]), ""]
+    out += [f"Where the episodes fail (first target, from the ground truth): reached = the gripper came within "
+            f"{100 * GRASP_TOL:.1f} cm of its centre, where a grasp holds it; lifted = it rose {100 * LIFT_Z:.0f} cm.", "",
+            md_table(["suite", "reached the target", "lifted it", "success"],
+                     [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in ("reached", "lifted", "success")))
+                      for k, r in S.items()]), ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
     out += ["## Inference modes and latency (same checkpoints, same observations, `single`)", "",
             md_table(["mode", "success % [95% CI] (n)", "median ms / chunk", "p90 ms", "vs explicit CoT"],
@@ -889,6 +918,8 @@ class Args:
     """train: the combinations seen in training; holdout: the held-out ones (sim.HOLDOUT)"""
     episodes: int = 100
     """evaluation episodes (seeds from data.EVAL_SEED_START + seed)"""
+    exec_horizon: int = EXEC_HORIZON
+    """actions executed from each predicted chunk before the policy is queried again"""
     perturb: str = "clean"
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
     latency: bool = False
@@ -939,10 +970,11 @@ def main(argv=None):
     perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")
-    policy = Policy(args.ckpt, mode=args.mode)
+    policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon)
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")
+    print(f"  where it fails (first target): {funnel_line(r)}")
     for f, (k, n) in sorted(r["families"].items()):
         print(f"  {f}: {k}/{n}")
     return r

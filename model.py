@@ -747,8 +747,11 @@ def sample_tau(n, dist, device=None):
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 
 
-def flow_matching_loss(dit, actions, state, cond, cond_pad):
-    """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III)."""
+def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1):
+    """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III).
+    samples > 1 draws that many (eps, tau) per sample on the same condition h."""
+    if samples > 1:
+        actions, state, cond, cond_pad = (x.repeat_interleave(samples, 0) for x in (actions, state, cond, cond_pad))
     eps = torch.randn_like(actions)
     tau = sample_tau(actions.shape[0], dit.cfg.tau_dist, actions.device)
     a_tau = (1 - tau[:, None, None]) * eps + tau[:, None, None] * actions

@@ -31,7 +31,7 @@ class Args(TrainArgs):
     """the Stage I checkpoint to start from"""
     out: str = "runs/stage2"
     """output folder: ckpt.pt and metrics.jsonl"""
-    steps_per_substage: int = 400
+    steps_per_substage: int = 300
     """steps of each of the three sub-stages (the paper: 2k/2k/2k on LIBERO)"""
     batch_size: int = 16
     """samples per step, summed over the torchrun processes (the paper: 16)"""

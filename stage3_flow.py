@@ -33,14 +33,14 @@ class Args(TrainArgs):
     """which stage wrote --init: 'stage2', or 'stage1' for the ablation variants that skip the curriculum"""
     out: str = "runs/stage3"
     """output folder: ckpt.pt and metrics.jsonl"""
-    steps: int = 2000
-    """optimizer steps (the paper: 40k on LIBERO)"""
+    steps: int = 6000
+    """optimizer steps (the paper: 40k on LIBERO, its longest stage; 2000 here gave 8% single success, 6000 34%)"""
     batch_size: int = 16
     """samples per step, summed over the torchrun processes (the paper: 16)"""
-    lr: float = 2e-4
-    """peak learning rate of the VLM group (the DiT group gets dit_lr_mult times this)"""
-    dit_lr_mult: float = 10.0
-    """the DiT's learning rate over the VLM's (paper: 1e-4 / 1e-5 = 10)"""
+    lr: float = 6e-4
+    """peak learning rate of the VLM group (2e-4: 34% single success, 6e-4: 64%, 1.5e-3: 26%, 6000 steps each)"""
+    dit_lr: float = 2e-3
+    """peak learning rate of the DiT group (the paper: 1e-4, 10x its VLM's 1e-5)"""
     freeze_vlm: bool = False
     """train the DiT alone on frozen VLM states"""
     dit_d_model: int = 128
@@ -55,6 +55,9 @@ class Args(TrainArgs):
     """Euler steps at inference (official code: 4)"""
     tau_dist: str = "uniform"
     """flow time distribution in training: 'uniform' (paper) or 'beta' (Beta(1.5, 1))"""
+    flow_samples: int = 1
+    """(noise, tau) draws per sample and step: the DiT trains on each VLM condition this many times (the VLM
+    pass, the dear part, runs once)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -114,7 +117,7 @@ def main(argv=None):
     if args.freeze_vlm:
         model.requires_grad_(False)
     vlm_params = [p for p in model.parameters() if p.requires_grad]
-    groups = [(list(dit.parameters()), args.lr * args.dit_lr_mult)] + ([(vlm_params, args.lr)] if vlm_params else [])
+    groups = [(list(dit.parameters()), args.dit_lr)] + ([(vlm_params, args.lr)] if vlm_params else [])
     opt = make_optimizer(groups, args.weight_decay)
     if args.resume:
         opt.load_state_dict(ck["optimizer"])
@@ -124,7 +127,7 @@ def main(argv=None):
     def loss_fn(step):
         batch = to_device(sample(), device)
         cond, pad = dit_condition(model, batch)
-        loss = flow_matching_loss(dit, batch["actions"], batch["state"], cond, pad)
+        loss = flow_matching_loss(dit, batch["actions"], batch["state"], cond, pad, samples=args.flow_samples)
         return loss, {"L_act_con": loss.item()}
 
     progress = Progress(args.out, args.steps, args.log_every, start, "stage3 ")

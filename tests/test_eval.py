@@ -116,3 +116,35 @@ def test_bbox_parsing_and_iou():
     assert ev.parse_bbox("BBox: [<loc0><loc16><loc31>].") is None
     assert ev.iou([0, 0, 0.5, 0.5], [0, 0, 0.5, 0.5]) == 1.0 and ev.iou([0, 0, 0.1, 0.1], [0.2, 0.2, 0.3, 0.3]) == 0
     assert np.isclose(ev.iou([0, 0, 0.2, 0.1], [0.1, 0, 0.3, 0.1]), 1 / 3)
+
+
+class _ExpertPolicy:
+    """The scripted expert behind the Policy interface: it must pass every mark of the funnel."""
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, instruction):
+        import sim
+        self.expert = sim.ScriptedExpert(self.env, seed=0)
+
+    def act(self, obs):
+        return self.expert.act(obs)
+
+
+class _CloseAtOnce:
+    """Closes its fingers where it starts, above everything, and stays there."""
+    def reset(self, instruction):
+        pass
+
+    def act(self, obs):
+        return np.array([0, 0, 0, 1.0], np.float32)
+
+
+def test_funnel_marks_where_an_episode_fails():
+    import sim
+    env = sim.PickPlaceEnv("single")
+    ok, _, _, _, marks = ev.rollout(_ExpertPolicy(env), env, ev.data.EVAL_SEED_START)
+    assert ok and marks == {"reached": True, "lifted": True, "success": True}
+    ok, _, _, _, marks = ev.rollout(_CloseAtOnce(), env, ev.data.EVAL_SEED_START)
+    assert not ok and marks == {"reached": False, "lifted": False, "success": False}
+    env.close()

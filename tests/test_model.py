@@ -187,6 +187,28 @@ def test_dit_learns_a_toy_conditional_distribution():
     assert err_right < 0.3 and err_right < 0.25 * err_wrong
 
 
+def test_flow_samples_pair_each_condition_with_its_own_actions():
+    """flow_matching_loss(samples=k) trains on k (eps, tau) draws per sample: B * k rows, in which row j holds
+    sample j // k's actions, state, condition and padding (a mix-up would teach the wrong chunk)."""
+    seen = {}
+
+    class Recorder(torch.nn.Module):
+        cfg = DiTConfig(d_cond=4, horizon=2, action_dim=2)
+
+        def forward(self, a_tau, tau, state, cond, pad):
+            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad)
+            return torch.zeros_like(a_tau)
+    B, k = 3, 4
+    actions = torch.arange(B, dtype=torch.float)[:, None, None].expand(B, 2, 2)
+    state, cond = actions[:, 0].clone(), actions[:, :1, :1].expand(B, 5, 4).clone()
+    pad = torch.tensor([[False] * 5, [False] * 4 + [True], [False] * 3 + [True] * 2])
+    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k)
+    owner = torch.arange(B).repeat_interleave(k).float()
+    assert seen["a_tau"].shape == (B * k, 2, 2) and seen["tau"].unique().numel() == B * k   # fresh draws
+    assert torch.equal(seen["state"][:, 0], owner) and torch.equal(seen["cond"][:, 0, 0], owner)
+    assert torch.equal(seen["pad"].sum(1), torch.tensor([0, 1, 2]).repeat_interleave(k))
+
+
 def test_dit_sampler_with_per_chunk_caches_matches_plain_euler_steps():
     """ActionExpert.sample computes the cross-attention keys/values of the VLM states and the adaLN parameters of
     the Euler taus once per chunk: it must give what calling the full DiT at every step gives, and padding (here

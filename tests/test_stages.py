@@ -97,13 +97,13 @@ def test_stage2_remaining_losses_fall(stage2_run):
 def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_run, tmp_path):
     out = str(tmp_path / "stage3")
     init = os.path.join(stage2_run, "ckpt.pt")
-    args = ["--data", sim_dataset, "--init", init, "--out", out, "--lr", "1e-3", "--log-every", "10",
-            "--batch-size", "16", "--dit-d-model", "64", "--dit-layers", "2"]
+    args = ["--data", sim_dataset, "--init", init, "--out", out, "--lr", "1e-3", "--dit-lr", "1e-2",
+            "--log-every", "10", "--batch-size", "16", "--dit-d-model", "64", "--dit-layers", "2"]
     stage3_flow.main(args + ["--steps", "150"])
     first, last = first_last(metrics(out), "L_act_con")
     assert last < 0.7 * first, f"L_act_con: {first:.3f} -> {last:.3f}"
     trained = sample_error(os.path.join(out, "ckpt.pt"), sim_dataset)
-    stage3_flow.main(args + ["--steps", "1", "--lr", "0", "--out", str(tmp_path / "untrained")])
+    stage3_flow.main(args + ["--steps", "1", "--lr", "0", "--dit-lr", "0", "--out", str(tmp_path / "untrained")])
     untrained = sample_error(str(tmp_path / "untrained" / "ckpt.pt"), sim_dataset)
     assert trained < 0.8 * untrained, f"sample error trained {trained:.3f} vs untrained {untrained:.3f}"
 
