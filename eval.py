@@ -30,8 +30,8 @@ import torch
 import data
 import sim
 from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
-                   count_params, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
-from stage1_explicit import image_reliance, parse_config
+                   count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
+from stage1_explicit import derangement, image_reliance, parse_config, shuffle_images
 
 HOLDOUT = sim.HOLDOUT
 EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
@@ -420,6 +420,34 @@ def box_scores(pairs):
     errs = [1.0 if b is None else float(np.linalg.norm((b[:2] + b[2:] - t[:2] - t[2:]) / 2)) for b, t in pairs]
     return {"iou": float(ious.mean()), "hit": float((ious >= 0.5).mean()), "centre_err": float(np.mean(errs)),
             "n": len(pairs)}
+
+
+@torch.no_grad()
+def action_reliance(ck, dataset, n=256, seed=0):
+    """What does the DiT act on? L_act_con of a Stage III checkpoint on n samples of `dataset` (a path or a loaded
+    dataset) with everything its own, with the images (current and future) shuffled across the batch, and with the
+    DiT's state shuffled; the same noise and flow times in all three. A loss that rises is an input the action uses.
+    ck: a path, a checkpoint dict, or a (model, dit, tok, fast, data_config, sequence mode) tuple."""
+    from stage3_flow import dit_condition
+    if isinstance(ck, tuple):
+        model, dit, tok, fast, dcfg, mode = ck
+    else:
+        ck = load_checkpoint(ck, "stage3") if isinstance(ck, str) else ck
+        model, (tok, fast), dcfg, mode = build_model(ck), load_tokenizers(ck), ck["data_config"], ck["mode"]
+        dit = ActionExpert(DiTConfig(**ck["dit_config"]))
+        dit.load_state_dict(ck["dit"])
+    model.eval(), dit.eval()
+    d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
+    ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"], horizon=dcfg["horizon"])
+    b = ds.batch(np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False))
+    perm = derangement(len(b["state"]), seed)
+
+    def loss(batch, state):
+        torch.manual_seed(seed)
+        cond, pad = dit_condition(model, batch)
+        return flow_matching_loss(dit, batch["actions"], state, cond, pad).item()
+    return {"own": loss(b, b["state"]), "shuffled images": loss(shuffle_images(b, seed), b["state"]),
+            "shuffled DiT state": loss(b, b["state"][perm])}
 
 
 @torch.no_grad()
@@ -926,6 +954,8 @@ class Args:
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50
     """calls per mode for --latency and --bench-model"""
+    action_reliance: bool = False
+    """for a Stage III --ckpt: its L_act_con on --data with own inputs, shuffled images and shuffled DiT state"""
     grounding: bool = False
     """for a Stage I --ckpt: image reliance per loss on --data and the t = 0 BBox IoU on --episodes evaluation seeds"""
     data: str = "data/single.npz,data/long.npz"
@@ -954,6 +984,10 @@ def main(argv=None):
         for name, r in lat.items():
             print(f"{name}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms over {r['n']} calls")
         return lat
+    if args.action_reliance:
+        res = action_reliance(args.ckpt, args.data)
+        print(f"{args.ckpt}: L_act_con " + ", ".join(f"{k} {v:.3f}" for k, v in res.items()))
+        return res
     if args.grounding:
         for k, v in image_reliance(args.ckpt, args.data).items():
             print(f"{k}: own images {v['own']:.3f}, shuffled {v['shuffled']:.3f} ({v['shuffled'] / v['own']:.2f}x)")

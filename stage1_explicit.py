@@ -346,11 +346,15 @@ def data_config(args):
 # ----------------------------------------------------------------------------------------------------------------
 # The shortcut check: does the model look at its image?
 # ----------------------------------------------------------------------------------------------------------------
+def derangement(n, seed=0):
+    """A permutation of 0 .. n-1 without fixed points (a cyclic shift by 1 .. n-1): every sample gets another's."""
+    shift = 1 + torch.randint(0, max(n - 1, 1), (1,), generator=torch.Generator().manual_seed(seed))
+    return (torch.arange(n) + shift) % n
+
+
 def shuffle_images(batch, seed=0):
-    """The batch with its images (current and future) given to other samples: a permutation without fixed points."""
-    n = batch["image"].shape[0]
-    shift = 1 + torch.randint(0, max(n - 1, 1), (1,), generator=torch.Generator().manual_seed(seed))   # 1 .. n-1
-    perm = (torch.arange(n) + shift) % n
+    """The batch with its images (current and future) given to other samples."""
+    perm = derangement(batch["image"].shape[0], seed)
     return {**batch, "image": batch["image"][perm], "image_next": batch["image_next"][perm]}
 
 

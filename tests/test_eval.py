@@ -101,6 +101,26 @@ def test_image_reliance_is_equal_for_a_blind_model_and_differs_for_one_that_look
     assert all(abs(v["own"] - v["shuffled"]) < 1e-6 for v in blind.values())
 
 
+def test_action_reliance_tells_which_inputs_the_dit_uses(sim_dataset):
+    import torch
+    from model import ActionExpert, DiTConfig
+    model, tok, fast, dcfg = _tiny_vlm(sim_dataset)
+    dit = ActionExpert(DiTConfig(d_cond=32, d_model=32, n_layer=2, n_head=2, state_cols=(0, 1, 2, 3)))
+    with torch.no_grad():            # large random weights: the loss depends on every input
+        for p in [*model.parameters(), *dit.parameters()]:
+            if p.dim() > 1:
+                p.normal_(0, 0.3)
+    uses = ev.action_reliance((model, dit, tok, fast, dcfg, "stage3"), sim_dataset, n=32)
+    assert abs(uses["shuffled images"] - uses["own"]) > 1e-4 and abs(uses["shuffled DiT state"] - uses["own"]) > 1e-4
+    with torch.no_grad():            # a blind encoder and a DiT that ignores its state
+        model.vision.proj[0].weight.zero_()
+        model.vision.proj[0].bias.zero_()
+        dit.state_in.weight.zero_()
+    ignores = ev.action_reliance((model, dit, tok, fast, dcfg, "stage3"), sim_dataset, n=32)
+    assert abs(ignores["shuffled images"] - ignores["own"]) < 1e-6
+    assert abs(ignores["shuffled DiT state"] - ignores["own"]) < 1e-6
+
+
 def test_shuffled_images_go_to_other_samples():
     import torch
     b = {"image": torch.arange(6)[:, None], "image_next": torch.arange(6)[:, None] + 10, "state": torch.zeros(6)}
