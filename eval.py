@@ -6,7 +6,7 @@ figure "Effect of EMA on latent text token distributions") and the latency claim
 than explicit CoT). Every number here is measured by a command of this file on evaluation seeds that training never
 saw (data.EVAL_SEED_START and up).
 
-    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~30 min)
+    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~60 min)
     python eval.py --pipeline --quick      # the same end to end in about 2 minutes (what the smoke test runs)
     python eval.py --ckpt runs/stage3/ckpt.pt --suite single --episodes 100     # one success rate
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs
