@@ -530,6 +530,10 @@ class SequenceDataset:
     def batch(self, idx):
         return collate([self[int(i)] for i in idx], self.tok.pad_id)
 
+    def random_batch(self, n, seed=0):
+        """A batch of n distinct samples chosen by a seeded generator: the fixed batch of the diagnostics."""
+        return self.batch(np.random.default_rng(seed).choice(len(self), min(n, len(self)), replace=False))
+
 
 def collate(samples, pad_id=0):
     """Samples -> the batch dict of model.py. The prompt is LEFT-padded, so the first token after " @ " (and with it

@@ -166,6 +166,7 @@ def family(task):
 
 GRASP_TOL = 0.025        # "reached": the end effector within 2.5 cm of the first target, where the expert holds it
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
+MARKS = ("reached", "lifted", "success")   # rollout()'s marks, in the order an episode passes them
 
 
 def rollout(policy, env, seed, perturb=None, frames_every=0):
@@ -212,13 +213,6 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
     env.close()
     return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams,
             "funnel": funnel}
-
-
-def funnel_line(r):
-    """'reached the target 10/30, lifted it 2/30, success 1/30' from success_rate()'s result."""
-    f, n = r["funnel"], r["n"]
-    return (f"reached the target {f['reached']}/{n}, lifted it {f['lifted']}/{n}, "
-            f"success {f['success']}/{n}")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -368,8 +362,7 @@ def collect_latents(ck, dataset_path, n=256, seed=0):
     mode = "stage3" if ck["stage"] in ("stage2", "stage3") and dcfg["cot"] == "explicit" else "stage1"
     ds = data.SequenceDataset(data.load_dataset(dataset_path), tok, fast, mode=mode, img_next=dcfg["img_next"],
                               actions=False, horizon=dcfg["horizon"], future=dcfg["future"])
-    idx = np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False)
-    batch = ds.batch(idx)
+    batch = ds.random_batch(n, seed)
     h, types = model(batch)
     out = {"img_next": h[types == IMG_NEXT].numpy()}
     if (types == THINK).any():
@@ -439,7 +432,7 @@ def action_reliance(ck, dataset, n=256, seed=0):
     model.eval(), dit.eval()
     d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
     ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"], horizon=dcfg["horizon"])
-    b = ds.batch(np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False))
+    b = ds.random_batch(n, seed)
     perm = derangement(len(b["state"]), seed)
 
     def loss(batch, state):
@@ -839,7 +832,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
     out += [f"Where the episodes fail (first target, from the ground truth): reached = the gripper came within "
             f"{100 * GRASP_TOL:.1f} cm of its centre, where a grasp holds it; lifted = it rose {100 * LIFT_Z:.0f} cm.", "",
             md_table(["suite", "reached the target", "lifted it", "success"],
-                     [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in ("reached", "lifted", "success")))
+                     [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in MARKS))
                       for k, r in S.items()]), ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
     out += ["## Inference modes and latency (same checkpoints, same observations, `single`)", "",
@@ -1008,7 +1001,7 @@ def main(argv=None):
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")
-    print(f"  where it fails (first target): {funnel_line(r)}")
+    print("  where it fails (first target): " + ", ".join(f"{m} {r['funnel'][m]}/{r['n']}" for m in MARKS))
     for f, (k, n) in sorted(r["families"].items()):
         print(f"  {f}: {k}/{n}")
     return r

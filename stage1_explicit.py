@@ -377,7 +377,7 @@ def image_reliance(ck, dataset, n=128, seed=0):
     else:
         d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
         ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"])
-        b = ds.batch(np.random.default_rng(seed).choice(len(ds), min(n, len(ds)), replace=False))
+        b = ds.random_batch(n, seed)
     b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
     own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))
     model.train(was_training)
