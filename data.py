@@ -43,6 +43,7 @@ from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer,
 
 FORMAT_VERSION = 2          # 2: BBox as location words
 EVAL_SEED_START = 1_000_000
+TAKEOVER_SEED_START = 200_000    # recovery episodes (eval.py --takeover): training layouts the demos do not use
 HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
 N_IMG_NEXT = 16            # <img_next> tokens per sequence (paper: 16)
 OPEN_LEVEL = 0.95          # gripper opening at which the gripper counts as open again
@@ -64,13 +65,25 @@ def regenerate_hint(path):
 # ----------------------------------------------------------------------------------------------------------------
 # 1. Collection with the scripted expert
 # ----------------------------------------------------------------------------------------------------------------
-def record_episode(env, seed, noise=0.0):
+def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     """One seeded expert episode, recorded per step (the observation before the action). None if it failed.
 
     noise > 0 is DART (Laskey et al. 2017): the env executes the expert's action plus Gaussian noise of that std on
-    the motion, but the expert's own action is what gets recorded, so the data show how to recover from a drift."""
+    the motion, but the expert's own action is what gets recorded, so the data show how to recover from a drift.
+
+    policy (an object with reset(instruction) and act(obs)) drives the first `takeover` steps unrecorded, then the
+    expert takes over from wherever the policy left the world (ScriptedExpert.resume) and only its part is recorded:
+    the states a trained policy reaches, with the expert's way out of them (DAgger, Ross et al. 2011, with the expert
+    finishing the episode instead of labelling the policy's actions). None if the policy succeeded before."""
     obs, info = env.reset(seed=seed)
     task, expert = info["task"], sim.ScriptedExpert(env, seed=seed)
+    if policy is not None:
+        policy.reset(info["instruction"])
+        for _ in range(takeover):
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            if terminated or truncated:
+                return None
+        expert.resume()
     rng = np.random.default_rng([seed, 7])
     rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
                            "object_bboxes", "container_bbox")}
@@ -100,13 +113,18 @@ def record_episode(env, seed, noise=0.0):
     return ep
 
 
-def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True, noise=0.0):
-    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated (noise: DART)."""
-    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True, noise=0.0, policy=None,
+            takeover=(0, 0)):
+    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated (noise: DART).
+    With a policy, each episode is a takeover (record_episode) after a number of policy steps drawn per seed from
+    takeover = [low, high); the episode limit is doubled, so that the expert has its own full budget left."""
+    max_steps = 2 * sim.MAX_STEPS[suite] if policy is not None else None
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=max_steps)
     episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
     while len(episodes) < n_episodes:
         assert seed < EVAL_SEED_START, f"training seed {seed} reached the evaluation seeds (>= {EVAL_SEED_START})"
-        ep = record_episode(env, seed, noise)
+        steps = int(np.random.default_rng([seed, 11]).integers(*takeover)) if policy is not None else 0
+        ep = record_episode(env, seed, noise, policy, steps)
         if ep is not None:
             ep.update(annotate_episode(ep))
             episodes.append(ep)
@@ -377,7 +395,8 @@ def part_texts(d):
 QUESTIONS = ("where is the {}", "find the {}")
 QA_SEED_START = 500_000     # fresh grounding scenes: training seeds, far from the demos' and below the evaluation's
 QA_BLOCK = 50_000           # scenes per block of seeds (Stage I's 3000 steps use 12,000)
-QA_STAGE2_BLOCK = 5
+QA_STAGE2_BLOCK = 5         # Stage I: blocks 0.., Stage II: 5.., Stage III: 8.. (one per torchrun process)
+QA_STAGE3_BLOCK = 8
 THING_NAMES = [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES] + \
               [f"{c} {k}" for c in sim.CONTAINER_COLOURS for k in sim.KINDS]
 

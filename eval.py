@@ -35,6 +35,8 @@ from stage1_explicit import derangement, image_reliance, parse_config, shuffle_i
 
 HOLDOUT = sim.HOLDOUT
 EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
+NOISE_SCALE = 0.0        # std of the DiT's starting noise at inference: 0 (the centre) succeeded in 56% of single
+                         # episodes where 1 (the trained distribution) did in 48.5%, on the same 200 seeds
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -56,7 +58,7 @@ class Policy:
       "nocot":    the prompt alone, no thinking and no img_next tokens (the paper's "infer w/o CoT").
     Acts with the first `exec_horizon` actions of each chunk, then queries again (receding horizon)."""
 
-    def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0):
+    def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0, noise_scale=NOISE_SCALE):
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         self.stage, self.dcfg = ck["stage"], ck["data_config"]
         self.model = build_model(ck).to(device).eval()
@@ -75,7 +77,7 @@ class Policy:
         self.exec_horizon, self.device = exec_horizon or EXEC_HORIZON, device
         if not 1 <= self.exec_horizon <= self.dcfg["horizon"]:
             raise ValueError(f"exec_horizon {self.exec_horizon}: use 1 .. {self.dcfg['horizon']} (the chunk length)")
-        self.gen = torch.Generator(device="cpu").manual_seed(seed)
+        self.gen, self.noise_scale = torch.Generator(device="cpu").manual_seed(seed), noise_scale
         self.queue, self.prompt = [], None
 
     def reset(self, instruction):
@@ -87,7 +89,7 @@ class Policy:
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
         H = self.dcfg["horizon"]
         out = generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
-                       dit=self.dit, action_shape=(H, 4), generator=self.gen)
+                       dit=self.dit, action_shape=(H, 4), generator=self.gen, noise_scale=self.noise_scale)
         if out["actions"] is not None:
             a = out["actions"].cpu().numpy()
         else:
@@ -213,6 +215,17 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
     env.close()
     return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams,
             "funnel": funnel}
+
+
+def collect_takeovers(ckpt, suite, episodes, out, seed=0):
+    """Recovery data, DAgger-style: the policy of ckpt drives each training episode for a number of steps drawn from
+    [0, 2/3 of the step limit), then the scripted expert takes over from the state the policy left (a missed grasp,
+    an empty hand over the container, the wrong object) and finishes; only the expert's part is recorded."""
+    episodes = data.collect(suite, episodes, seed_start=data.TAKEOVER_SEED_START, policy=Policy(ckpt, seed=seed),
+                            takeover=(0, 2 * sim.MAX_STEPS[suite] // 3))
+    data.save_dataset(out, episodes, suite)
+    print(f"wrote {out}")
+    return episodes
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -599,7 +612,7 @@ class Budget:
     long_episodes: int = 150
     s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
     s2: int = 300                   # Stage II steps per sub-stage
-    s3: int = 6000                  # Stage III steps
+    s3: int = 12000                 # Stage III steps
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
     eval_holdout: int = 50
@@ -761,17 +774,16 @@ def pipeline(args):
              for name, p in pols.items()}
     lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
     abl = run_ablations(root, B, timer, evaluate)
-    robust_pols = {"LaRA (main run)": lara,
-                   "LaRA (ablation budget)": Policy(f"{abl[LARA_ABL]['dir']}/stage3/ckpt.pt"),
-                   "no CoT (ablation budget)": Policy(f"{abl['no CoT']['dir']}/stage3/ckpt.pt")}
+    # the main run's model with and without thinking: the ablation-budget models do not act (0 clean), so their
+    # perturbed cells could only read 0 too
+    nocot = "no CoT at inference + DiT (Stage III)"
+    robust_pols = {"LaRA (main run)": (lara, S["single"]),
+                   "no CoT at inference + DiT (main run)": (pols[nocot], modes[nocot])}
     robust = {}
-    for pname, p in robust_pols.items():
+    for pname, (p, clean) in robust_pols.items():
         for qname, fn in perturbations(64).items():
-            if qname == "clean" and pname != "no CoT (ablation budget)":
-                robust[pname, qname] = S["single"] if p is lara else abl[LARA_ABL]["result"]
-                continue
-            robust[pname, qname] = timer.run(f"robustness: {pname}, {qname}", evaluate, p, "single",
-                                             B.robust_eval, perturb=fn)
+            robust[pname, qname] = clean if qname == "clean" else timer.run(
+                f"robustness: {pname}, {qname}", evaluate, p, "single", B.robust_eval, perturb=fn)
     train_path = f"{root}/data/single.npz,{root}/data/long.npz"
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
              for name, ck in (("with EMA (tau_v = 0.99)", f"{root}/runs/ablations/stage1_full/ckpt.pt"),
@@ -808,7 +820,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
            f"Written by `{cmd}` on {machine_line()}; total {timer.times and sum(timer.times.values()) / 60:.1f} min."
            f" Evaluation seeds from {data.EVAL_SEED_START + args.seed} (training seeds are below "
            f"{data.EVAL_SEED_START}); policies act with the first {EXEC_HORIZON} actions of each chunk of "
-           f"{data.HORIZON}. Budget: {asdict(B)}.", ""]
+           f"{data.HORIZON}, the DiT integrating from noise of std {NOISE_SCALE}. Budget: {asdict(B)}.", ""]
     rows = []
     for st in ("stage1", "stage2", "stage3"):
         ck = load_checkpoint(f"{runs}/{st}/ckpt.pt", st)
@@ -941,6 +953,9 @@ class Args:
     """evaluation episodes (seeds from data.EVAL_SEED_START + seed)"""
     exec_horizon: int = EXEC_HORIZON
     """actions executed from each predicted chunk before the policy is queried again"""
+    noise_scale: float = NOISE_SCALE
+    """std of the DiT's starting noise (0: integrate from its centre, the default; 1: sample the trained
+    distribution, as the paper)"""
     perturb: str = "clean"
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
     latency: bool = False
@@ -953,6 +968,10 @@ class Args:
     """for a Stage I --ckpt: image reliance per loss on --data and the t = 0 BBox IoU on --episodes evaluation seeds"""
     data: str = "data/single.npz,data/long.npz"
     """dataset file(s) for --grounding's image reliance"""
+    takeover: str = ""
+    """write recovery data to this .npz: the --ckpt policy drives --episodes training episodes of --suite (seeds from
+    data.TAKEOVER_SEED_START) for a random number of steps, then the scripted expert takes over and finishes; only
+    the expert's part is recorded (train on it with stage3_flow.py --init-stage stage3)"""
     bench_model: bool = False
     """time the model on this machine, untrained weights on real sequences of --bench-data: forward + backward of a
     Stage I and a Stage II (k = 3) batch of 32, the parts of one action chunk, one chunk per inference mode"""
@@ -988,6 +1007,8 @@ def main(argv=None):
             print(f"t = 0 BBox of the {k}: mean IoU {v['iou']:.3f}, IoU >= 0.5 in {100 * v['hit']:.0f}%, "
                   f"centre error {v['centre_err']:.3f} (n = {v['n']})")
         return
+    if args.takeover:
+        return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:
         print(f"python eval.py --bench-model --bench-data {args.bench_data} --threads {args.threads}  ({machine_line()})")
         res = bench_model(args.bench_data, n_calls=args.latency_calls, threads=args.threads)
@@ -997,7 +1018,7 @@ def main(argv=None):
     perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")
-    policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon)
+    policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon, noise_scale=args.noise_scale)
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")

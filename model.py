@@ -815,14 +815,15 @@ class Generator:
 
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
-             max_cot=100, max_act=64, action_shape=(8, 4), generator=None):
+             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
     mode "latent":   <|start_of_thinking|>, n_think latent passes, <|end_of_thinking|> (Stages II and III).
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
-    With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`); otherwise from
-    greedy FAST decoding.
+    With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
+    noise_scale: 1 samples the learned distribution, 0 integrates from its centre); otherwise from greedy FAST
+    decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text}.
     """
     if mode not in ("explicit", "latent", "nocot"):
@@ -851,7 +852,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     out = {"cot": tok.decode(cot), "fast": None, "actions": None}
     if dit is not None:
         cond, pad = g.condition()
-        noise = torch.randn(1, *action_shape, generator=generator).to(image.device)   # generator: a CPU one
+        noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
         out["actions"] = dit.sample(noise, state, cond, pad)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)

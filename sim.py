@@ -374,6 +374,22 @@ class ScriptedExpert:
         self.n_close, self.n_open = r.integers(2, 5), r.integers(1, 3)
         self.place_z = BASE_TOP[self.task.kind(self.task.container)] + HALF + r.uniform(0.01, 0.016)
 
+    def resume(self):
+        """Take over an episode in progress (another policy drove until now): read the target and the phase off the
+        world instead of this expert's own history. The first target not yet in the container is the one; held
+        between the fingers it is lifted and carried on, else the hand opens and reaches for it again (or, already
+        open just above it, descends). The next act() goes on from there."""
+        env = self.env
+        self.task = env.task
+        placed = [env.in_container(n) and not env.held(n) for n in self.task.targets]
+        self._start_target(next((i for i, p in enumerate(placed) if not p), len(placed) - 1))
+        obj, ee = env.body_pos(self.task.targets[self.target_index]), env.ee_pos()
+        if env.held(self.task.targets[self.target_index]) and np.linalg.norm(obj - ee) < 0.025:
+            self.phase = "lift"
+        elif env.gripper_opening() > 0.95 and np.all(np.abs(obj[:2] + self.jitter - ee[:2]) < 0.006) \
+                and obj[2] < ee[2] < self.hover_z + 0.02:
+            self.phase = "descend"
+
     def _slot(self, cont):
         """Where this target goes in the container: the centre (single), or two spots 6.4 cm apart (long)."""
         if len(self.task.targets) == 1:

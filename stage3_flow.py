@@ -21,8 +21,9 @@ from dataclasses import asdict, dataclass
 
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
+import data
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
-                             parse_config, save_on_rank0, setup, to_device, train_steps)
+                             parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps)
 
 
 @dataclass
@@ -30,11 +31,13 @@ class Args(TrainArgs):
     init: str = "runs/stage2/ckpt.pt"
     """the checkpoint to start from: Stage II (default); a Stage I one with --init-stage stage1 (ablations)"""
     init_stage: str = "stage2"
-    """which stage wrote --init: 'stage2', or 'stage1' for the ablation variants that skip the curriculum"""
+    """which stage wrote --init: 'stage2', 'stage1' for the ablation variants that skip the curriculum, or 'stage3'
+    to go on training a Stage III model (its VLM and DiT, a fresh optimizer and schedule), e.g. on recovery data"""
     out: str = "runs/stage3"
     """output folder: ckpt.pt and metrics.jsonl"""
-    steps: int = 6000
-    """optimizer steps (the paper: 40k on LIBERO, its longest stage; 2000 here gave 8% single success, 6000 34%)"""
+    steps: int = 12000
+    """optimizer steps (the paper: 40k on LIBERO, its longest stage; single success here, on 200 evaluation seeds
+    with the eval defaults: 56% at 6000 steps, 66% at 12000)"""
     batch_size: int = 16
     """samples per step, summed over the torchrun processes (the paper: 16)"""
     lr: float = 6e-4
@@ -58,6 +61,11 @@ class Args(TrainArgs):
     flow_samples: int = 1
     """(noise, tau) draws per sample and step: the DiT trains on each VLM condition this many times (the VLM
     pass, the dear part, runs once)"""
+    qa_batch: int = 0
+    """grounding questions per step on fresh scenes, as in Stages I and II: their L_qa + L_ground join the loss, so
+    that the VLM keeps its grounding while it learns to condition the DiT (not in the paper; 0: off)"""
+    w_ground: float = 1.0
+    """weight of L_ground on the questions' visual tokens (with --qa-batch)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -94,21 +102,21 @@ def main(argv=None):
     ckpt_path = os.path.join(args.out, "ckpt.pt")
     if args.resume:
         ck = load_checkpoint(ckpt_path, "stage3", hint="run python stage3_flow.py without --resume")
-        source = ck["source_stage"]
     else:
-        if args.init_stage not in ("stage1", "stage2"):
-            raise SystemExit(f"--init-stage {args.init_stage!r}: use 'stage2' or 'stage1'")
+        if args.init_stage not in ("stage1", "stage2", "stage3"):
+            raise SystemExit(f"--init-stage {args.init_stage!r}: use 'stage2', 'stage1' or 'stage3'")
         ck = load_checkpoint(args.init, args.init_stage)
-        source = args.init_stage
+    warm = args.resume or args.init_stage == "stage3"      # the VLM and the DiT both come from a Stage III run
+    source = ck["source_stage"] if warm else args.init_stage
     model = build_model(ck).to(device)
     tok, fast = load_tokenizers(ck)
     dcfg = dict(ck["data_config"])
-    dit_cfg = DiTConfig(**ck["dit_config"]) if args.resume else DiTConfig(
+    dit_cfg = DiTConfig(**ck["dit_config"]) if warm else DiTConfig(
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
         state_cols=dit_state_cols(args.dit_state))
     dit = ActionExpert(dit_cfg).to(device)
-    if args.resume:
+    if warm:
         dit.load_state_dict(ck["dit"])
     mode = stage3_mode(source, dcfg)
     dataset = build_dataset(args.data, mode, tok, fast, dcfg)
@@ -124,11 +132,16 @@ def main(argv=None):
     print(f"stage3: {len(dataset)} samples ({mode} sequences), DiT {count_params(dit) / 1e6:.2f}M, "
           f"VLM {sum(p.numel() for p in vlm_params) / 1e6:.2f}M trainable, device {device}")
 
+    questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start) \
+        if args.qa_batch and not args.freeze_vlm else None
+
     def loss_fn(step):
         batch = to_device(sample(), device)
         cond, pad = dit_condition(model, batch)
         loss = flow_matching_loss(dit, batch["actions"], batch["state"], cond, pad, samples=args.flow_samples)
-        return loss, {"L_act_con": loss.item()}
+        terms = {"L_act_con": loss}
+        loss = loss + question_loss(model, questions, args, device, terms)
+        return loss, {k: v.item() for k, v in terms.items()}
 
     progress = Progress(args.out, args.steps, args.log_every, start, "stage3 ")
     model.train(not args.freeze_vlm)

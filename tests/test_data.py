@@ -43,6 +43,34 @@ def test_only_successful_episodes_are_kept():
     assert data.record_episode(env, 0) is None          # the expert cannot finish in 5 steps
 
 
+class Fumbler:
+    """A stand-in policy: goes down where it starts and closes on nothing."""
+    def reset(self, instruction):
+        self.calls = 0
+
+    def act(self, obs):
+        self.calls += 1
+        return np.array([0.0, 0.0, -1.0, 1.0 if self.calls > 4 else -1.0], np.float32)
+
+
+def test_takeover_records_only_the_experts_way_out():
+    env = sim.PickPlaceEnv("single", holdout=sim.HOLDOUT, max_steps=2 * sim.MAX_STEPS["single"])
+    policy, k = Fumbler(), 10
+    ep = data.record_episode(env, 3, policy=policy, takeover=k)
+    assert ep is not None and policy.calls == k
+    env.reset(seed=3)
+    policy.reset("")
+    for _ in range(k):
+        obs, *_ = env.step(policy.act(None))
+    assert np.allclose(ep["states"][0], obs["state"]) and np.array_equal(ep["images"][0], obs["image"]), \
+        "the first recorded step is where the policy left the world"
+    assert ep["states"][0, 3] < 0.1 and ep["actions"][0, 3] < 0, "the expert opens the empty closed hand first"
+    assert not np.any(np.all(ep["actions"] == policy.act(None), axis=1)), "no policy action is recorded"
+    eps = data.collect("single", 3, seed_start=data.TAKEOVER_SEED_START, verbose=False, policy=Fumbler(),
+                       takeover=(5, 15))
+    assert len(eps) == 3 and all(ep["states"][0, 2] < 0.15 for ep in eps)   # every one starts lowered by the policy
+
+
 def test_training_seeds_never_reach_evaluation_seeds(single):
     assert single["seeds"].max() < data.EVAL_SEED_START
     assert list(single["seeds"]) == sorted(set(single["seeds"]))

@@ -50,6 +50,30 @@ def test_policy_actions_are_valid_env_actions(quick_root):
     env.close()
 
 
+def test_zero_noise_makes_the_dit_policy_deterministic(quick_root):
+    import sim
+    env = sim.PickPlaceEnv("single")
+    obs, info = env.reset(seed=ev.data.EVAL_SEED_START)
+    ck = os.path.join(quick_root, "runs", "stage3", "ckpt.pt")
+    chunks = {}
+    for scale in (0.0, 1.0):
+        for seed in (0, 1):
+            policy = ev.Policy(ck, seed=seed, noise_scale=scale)
+            policy.reset(info["instruction"])
+            chunks[scale, seed] = policy.chunk(obs)[0]
+    env.close()
+    assert np.array_equal(chunks[0.0, 0], chunks[0.0, 1]), "no noise: the generator's seed does not matter"
+    assert not np.allclose(chunks[1.0, 0], chunks[1.0, 1]), "unit noise: two seeds sample two chunks"
+
+
+def test_takeover_data_from_a_trained_policy_load_as_a_dataset(quick_root, tmp_path):
+    out = str(tmp_path / "takeover.npz")
+    ev.main(["--takeover", out, "--ckpt", os.path.join(quick_root, "runs", "stage3", "ckpt.pt"), "--episodes", "2"])
+    d = ev.data.load_dataset(out)
+    assert len(d["seeds"]) == 2 and d["seeds"].min() >= ev.data.TAKEOVER_SEED_START
+    assert d["seeds"].max() < ev.data.EVAL_SEED_START
+
+
 class RecordingPolicy:
     def __init__(self):
         self.seen = []

@@ -283,6 +283,55 @@ def test_expert_phases_follow_the_script(long_env):
     assert seen == script[:len(seen)] and len(seen) >= len(script) - 1, seen
 
 
+def finish(env, expert, obs):
+    for _ in range(env.max_steps - env.t):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            return info["success"]
+    return False
+
+
+def test_expert_takes_over_from_whatever_state_another_driver_left():
+    """resume() reads the target and the phase off the world: after random motions with random gripper commands,
+    in the middle of the expert's own grasp, or after the first object of `long` is placed, it still finishes."""
+    wins = []
+    for suite, seeds in (("single", range(6)), ("long", range(3))):
+        env = sim.PickPlaceEnv(suite=suite, split="all", max_steps=2 * sim.MAX_STEPS[suite])
+        for seed in seeds:
+            rng = np.random.default_rng(seed)
+            obs, _ = env.reset(seed=seed)
+            for _ in range(int(rng.integers(5, 30))):
+                obs, *_ = env.step(rng.uniform(-1, 1, 4))
+            expert = sim.ScriptedExpert(env, seed=seed)
+            expert.resume()
+            wins.append(finish(env, expert, obs))
+        env.close()
+    assert sum(wins) >= len(wins) - 1, wins
+
+
+def test_resume_reads_the_phase_off_the_world(env, long_env):
+    run_expert(env, 5, until="lift")                          # the target is held, about to be lifted
+    fresh = sim.ScriptedExpert(env, seed=1)
+    fresh.resume()
+    assert (fresh.target_index, fresh.phase) == (0, "lift")
+    env.reset(seed=5)                                         # closed on nothing, far from every object
+    for _ in range(6):
+        obs, *_ = env.step(np.array([0, 0, 0, 1.0]))
+    assert env.gripper_opening() < 0.1
+    fresh = sim.ScriptedExpert(env, seed=1)
+    fresh.resume()
+    assert fresh.phase == "reach" and fresh.act(obs)[3] < 0, "an empty closed hand opens and reaches again"
+    obs, _ = long_env.reset(seed=3)                           # long: the first object placed, the hand retreated
+    expert = sim.ScriptedExpert(long_env, seed=3)
+    obs, *_ = long_env.step(expert.act(obs))
+    while not (expert.target_index == 1 and expert.phase == "reach"):
+        obs, *_ = long_env.step(expert.act(obs))
+    assert long_env.in_container(long_env.task.targets[0])
+    fresh = sim.ScriptedExpert(long_env, seed=1)
+    fresh.resume()
+    assert (fresh.target_index, fresh.phase) == (1, "reach"), "the placed first object is not picked again"
+
+
 # ---------------------------------------------------------------- holdout split and registration
 def test_holdout_split_semantics():
     combo = lambda task, name: (*task.names[name].split(), task.kind(task.container))

@@ -106,6 +106,32 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     stage3_flow.main(args + ["--steps", "1", "--lr", "0", "--dit-lr", "0", "--out", str(tmp_path / "untrained")])
     untrained = sample_error(str(tmp_path / "untrained" / "ckpt.pt"), sim_dataset)
     assert trained < 0.8 * untrained, f"sample error trained {trained:.3f} vs untrained {untrained:.3f}"
+    # --init-stage stage3 goes on from the trained VLM and DiT (here at lr 0: the very same model)
+    stage3_flow.main(args + ["--steps", "1", "--lr", "0", "--dit-lr", "0", "--init", os.path.join(out, "ckpt.pt"),
+                             "--init-stage", "stage3", "--out", str(tmp_path / "again")])
+    again = str(tmp_path / "again" / "ckpt.pt")
+    assert sample_error(again, sim_dataset) == pytest.approx(trained, abs=1e-6)
+    assert load_checkpoint(again, "stage3")["source_stage"] == "stage2"
+
+
+def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
+    """Stage III's flow loss alone lets the VLM forget how to read out a BBox; co-training on the grounding questions
+    (--qa-batch) keeps the answers (measured on the main run: L_qa 6.2 without, 0.13 with)."""
+    import data
+    from model import build_model, load_tokenizers, vlm_losses
+    init = os.path.join(stage2_run, "ckpt.pt")
+    base = ["--data", sim_dataset, "--init", init, "--steps", "60", "--lr", "3e-3", "--log-every", "10",
+            "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "1"]
+    losses = {}
+    for qa in (0, 8):
+        out = str(tmp_path / f"qa{qa}")
+        stage3_flow.main(base + ["--out", out, "--qa-batch", str(qa)])
+        assert ("L_qa" in metrics(out)[-1]) == (qa > 0)
+        ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
+        model, (tok, _) = build_model(ck).eval(), load_tokenizers(ck)
+        with torch.no_grad():
+            losses[qa] = vlm_losses(model, data.GroundingQuestions(tok, block=7).batch(32))["L_cot"].item()
+    assert losses[8] < 0.8 * losses[0], losses
 
 
 def sample_error(ckpt, dataset, n=64):
