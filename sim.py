@@ -357,6 +357,9 @@ class PickPlaceEnv(gym.Env):
 
 
 # ---------------------------------------------------------------- the scripted expert
+HOLD_DIST = 0.025    # metres: a target farther than this from the end effector is not in the hand
+
+
 class ScriptedExpert:
     """reach above the target, descend, close, lift, carry over the container, lower, open, retreat (then the next
     target in `long`). Reads ground truth from the env; small seeded jitter in goals, heights, waits and actions.
@@ -384,7 +387,7 @@ class ScriptedExpert:
         placed = [env.in_container(n) and not env.held(n) for n in self.task.targets]
         self._start_target(next((i for i, p in enumerate(placed) if not p), len(placed) - 1))
         obj, ee = env.body_pos(self.task.targets[self.target_index]), env.ee_pos()
-        if env.held(self.task.targets[self.target_index]) and np.linalg.norm(obj - ee) < 0.025:
+        if env.held(self.task.targets[self.target_index]) and np.linalg.norm(obj - ee) < HOLD_DIST:
             self.phase = "lift"
         elif env.gripper_opening() > 0.95 and np.all(np.abs(obj[:2] + self.jitter - ee[:2]) < 0.006) \
                 and obj[2] < ee[2] < self.hover_z + 0.02:
@@ -421,7 +424,7 @@ class ScriptedExpert:
         above_obj = np.append(obj[:2] + self.jitter, self.hover_z)
         offset = obj[:2] - ee[:2] if p in ("carry", "lower") else 0     # where in the fingers the object sits
         over_cont = np.append(cont[:2] + self._slot(cont) - offset, self.carry_z)
-        if p in ("lift", "carry", "lower") and np.linalg.norm(obj - ee) > 0.025:   # it slipped out: start again
+        if p in ("lift", "carry", "lower") and np.linalg.norm(obj - ee) > HOLD_DIST:   # it slipped out: start again
             self.phase, self.wait = "reach", 0
             return above_obj, False, False
         if p == "reach":

@@ -19,9 +19,9 @@ at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone
 import os
 from dataclasses import asdict, dataclass
 
+import data
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
-import data
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
                              parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps)
 
