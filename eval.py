@@ -169,16 +169,20 @@ def family(task):
 GRASP_TOL = 0.025        # "reached": the end effector within 2.5 cm of the first target, where the expert holds it
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
 MARKS = ("reached", "lifted", "success")   # rollout()'s marks, in the order an episode passes them
+LONG_MARKS = ("reached", "lifted", "placed", "reached 2nd", "lifted 2nd", "success")   # the same, with two targets
 
 
 def rollout(policy, env, seed, perturb=None, frames_every=0):
-    """One episode; returns (success, steps, frames, task, marks). marks: how far the first target got, from the
-    ground truth: 'reached' (the end effector came within GRASP_TOL of it: where the expert's grasp holds it), 'lifted'
-    (it rose LIFT_Z above its rest), 'success'. They say where the failures happen."""
+    """One episode; returns (success, steps, frames, task, marks). marks: how far the targets got, from the ground
+    truth: 'reached' (the end effector came within GRASP_TOL of the first target: where the expert's grasp holds
+    it), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the failures happen. With two targets
+    (`long`) also 'placed' (the first one lay released in the container at some step) and 'reached 2nd' and
+    'lifted 2nd' (the same marks for the second target), in LONG_MARKS order."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
-    target = env.task.targets[0]
-    rest_z, reached, lifted = env.body_pos(target)[2], False, False
+    targets = env.task.targets
+    rest_z = [env.body_pos(n)[2] for n in targets]
+    reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
     rng, frames = np.random.default_rng(seed), []
     for t in range(env.max_steps):
         if perturb is not None:
@@ -186,11 +190,18 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         if frames_every and t % frames_every == 0:
             frames.append(obs["image"])
         obs, _, terminated, truncated, info = env.step(policy.act(obs))
-        reached = reached or bool(np.linalg.norm(env.ee_pos() - env.body_pos(target)) < GRASP_TOL)
-        lifted = lifted or bool(env.body_pos(target)[2] > rest_z + LIFT_Z)
+        for i, name in enumerate(targets):
+            p = env.body_pos(name)
+            reached[i] = reached[i] or bool(np.linalg.norm(env.ee_pos() - p) < GRASP_TOL)
+            lifted[i] = lifted[i] or bool(p[2] > rest_z[i] + LIFT_Z)
+        if len(targets) > 1 and not placed:
+            placed = env.in_container(targets[0]) and not env.held(targets[0])
         if terminated or truncated:
             break
-    marks = {"reached": reached, "lifted": lifted, "success": bool(info["success"])}
+    marks = {"reached": reached[0], "lifted": lifted[0]}
+    if len(targets) > 1:
+        marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}
+    marks["success"] = bool(info["success"])
     return info["success"], t + 1, frames, info["task"], marks
 
 
@@ -846,6 +857,13 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
             md_table(["suite", "reached the target", "lifted it", "success"],
                      [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in MARKS))
                       for k, r in S.items()]), ""]
+    two = [k for k, r in S.items() if "placed" in r["funnel"]]
+    if two:
+        out += ["With two targets: placed = the first lay released in the container; then the same marks for the "
+                "second.", "",
+                md_table(["suite", "placed the first", "reached the 2nd", "lifted the 2nd", "success"],
+                         [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[2:])) for k in two]),
+                ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
     out += ["## Inference modes and latency (same checkpoints, same observations, `single`)", "",
             md_table(["mode", "success % [95% CI] (n)", "median ms / chunk", "p90 ms", "vs explicit CoT"],
@@ -1022,7 +1040,7 @@ def main(argv=None):
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")
-    print("  where it fails (first target): " + ", ".join(f"{m} {r['funnel'][m]}/{r['n']}" for m in MARKS))
+    print("  where it fails: " + ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()))
     for f, (k, n) in sorted(r["families"].items()):
         print(f"  {f}: {k}/{n}")
     return r

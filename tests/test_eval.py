@@ -168,3 +168,23 @@ def test_funnel_marks_where_an_episode_fails():
     ok, _, _, _, marks = ev.rollout(_CloseAtOnce(), env, ev.data.EVAL_SEED_START)
     assert not ok and marks == {"reached": False, "lifted": False, "success": False}
     env.close()
+
+
+class _FirstOnly(_ExpertPolicy):
+    """The expert until the first target lies released in the container; then it stays where it is, open."""
+    def act(self, obs):
+        first = self.env.task.targets[0]
+        if self.env.in_container(first) and not self.env.held(first) and self.expert.phase == "retreat":
+            return np.array([0, 0, 0, -1.0], np.float32)
+        return self.expert.act(obs)
+
+
+def test_long_funnel_marks_the_second_target_apart():
+    import sim
+    env = sim.PickPlaceEnv("long")
+    ok, _, _, _, marks = ev.rollout(_ExpertPolicy(env), env, ev.data.EVAL_SEED_START)
+    assert ok and tuple(marks) == ev.LONG_MARKS and all(marks.values())
+    ok, _, _, _, marks = ev.rollout(_FirstOnly(env), env, ev.data.EVAL_SEED_START)
+    assert not ok and marks == {"reached": True, "lifted": True, "placed": True, "reached 2nd": False,
+                                "lifted 2nd": False, "success": False}
+    env.close()
