@@ -37,6 +37,9 @@ HOLDOUT = sim.HOLDOUT
 EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
 NOISE_SCALE = 0.0        # std of the DiT's starting noise at inference: 0 (the centre) succeeded in 56% of single
                          # episodes where 1 (the trained distribution) did in 48.5%, on the same 200 seeds
+FLOW_STEPS = 1           # the DiT's Euler steps at inference (trained checkpoints say 4, the official code's): from
+                         # zero noise one step returns the velocity at tau = 0, the DiT's estimate of the mean chunk;
+                         # it succeeded in 144 of 200 single episodes where 4 steps did in 132 (README, third round)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -58,7 +61,8 @@ class Policy:
       "nocot":    the prompt alone, no thinking and no img_next tokens (the paper's "infer w/o CoT").
     Acts with the first `exec_horizon` actions of each chunk, then queries again (receding horizon)."""
 
-    def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0, noise_scale=NOISE_SCALE):
+    def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0, noise_scale=NOISE_SCALE,
+                 flow_steps=FLOW_STEPS):
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         self.stage, self.dcfg = ck["stage"], ck["data_config"]
         self.model = build_model(ck).to(device).eval()
@@ -78,6 +82,9 @@ class Policy:
         if not 1 <= self.exec_horizon <= self.dcfg["horizon"]:
             raise ValueError(f"exec_horizon {self.exec_horizon}: use 1 .. {self.dcfg['horizon']} (the chunk length)")
         self.gen, self.noise_scale = torch.Generator(device="cpu").manual_seed(seed), noise_scale
+        if flow_steps is not None and flow_steps < 1:
+            raise ValueError(f"flow_steps {flow_steps}: use at least 1 (None: the checkpoint's own)")
+        self.flow_steps = flow_steps
         self.queue, self.prompt = [], None
 
     def reset(self, instruction):
@@ -89,7 +96,8 @@ class Policy:
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
         H = self.dcfg["horizon"]
         out = generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
-                       dit=self.dit, action_shape=(H, 4), generator=self.gen, noise_scale=self.noise_scale)
+                       dit=self.dit, action_shape=(H, 4), generator=self.gen, noise_scale=self.noise_scale,
+                       flow_steps=self.flow_steps)
         if out["actions"] is not None:
             a = out["actions"].cpu().numpy()
         else:
@@ -306,9 +314,10 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
             cond, pad = g.condition()
             ctx = timed("DiT context, once per chunk (state token, cond_proj, cross k/v)",
                         lambda: dit.context(state, cond, pad))
-            mods = timed("DiT adaLN of the 4 taus, once per chunk", lambda: dit.timestep(taus))
+            k = dit.cfg.flow_steps
+            mods = timed(f"DiT adaLN of the {k} tau(s), once per chunk", lambda: dit.timestep(taus))
             for i in range(dit.cfg.flow_steps):
-                timed("DiT velocity, one Euler step (x4)", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
+                timed(f"DiT velocity, one Euler step (x{k})", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
             g = Generator(model, image, state, prompt)
             for _ in range(n_cot):
                 timed("explicit: one CoT token pass (argmax + feed)", lambda: g.feed([int(g.logits().argmax())], [TEXT]))
@@ -324,7 +333,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2):
     torch.manual_seed(0)
     tok, fast = data.build_tokenizers(data_path)
     model = build_model(ModelConfig(vocab_size=tok.vocab_size))
-    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model))
+    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model, flow_steps=FLOW_STEPS))   # the Euler steps Policy takes
     raw = data.load_dataset(data_path)
     idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
     res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
@@ -831,7 +840,8 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
            f"Written by `{cmd}` on {machine_line()}; total {timer.times and sum(timer.times.values()) / 60:.1f} min."
            f" Evaluation seeds from {data.EVAL_SEED_START + args.seed} (training seeds are below "
            f"{data.EVAL_SEED_START}); policies act with the first {EXEC_HORIZON} actions of each chunk of "
-           f"{data.HORIZON}, the DiT integrating from noise of std {NOISE_SCALE}. Budget: {asdict(B)}.", ""]
+           f"{data.HORIZON}, the DiT integrating from noise of std {NOISE_SCALE} in {FLOW_STEPS} Euler step(s). "
+           f"Budget: {asdict(B)}.", ""]
     rows = []
     for st in ("stage1", "stage2", "stage3"):
         ck = load_checkpoint(f"{runs}/{st}/ckpt.pt", st)
@@ -974,6 +984,9 @@ class Args:
     noise_scale: float = NOISE_SCALE
     """std of the DiT's starting noise (0: integrate from its centre, the default; 1: sample the trained
     distribution, as the paper)"""
+    flow_steps: int = FLOW_STEPS
+    """the DiT's Euler steps per chunk (1, the default: the mean chunk from zero noise; 4: the paper's sampler, with
+    --noise-scale 1)"""
     perturb: str = "clean"
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
     latency: bool = False
@@ -1036,7 +1049,8 @@ def main(argv=None):
     perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")
-    policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon, noise_scale=args.noise_scale)
+    policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon, noise_scale=args.noise_scale,
+                    flow_steps=args.flow_steps)
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")

@@ -622,7 +622,8 @@ class DiTConfig:
     n_head: int = 4
     action_dim: int = 4
     horizon: int = 8
-    state_cols: tuple = VLM_STATE   # columns of the normalised state the DiT reads: z and opening (no x, y), or all 4
+    state_cols: tuple = (0, 1, 2, 3)   # columns of the normalised state the DiT reads: all 4 (GR00T style, Stage
+                                       # III's default), or VLM_STATE's z and opening (no x, y)
     n_future: int = 4            # learned "future tokens" as in GR00T N1.5
     flow_steps: int = 4          # Euler steps at inference, as the official code
     tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
@@ -701,7 +702,7 @@ class ActionExpert(nn.Module):
         """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
         of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding)."""
         B, n_pre = state.shape[0], 1 + self.cfg.n_future
-        state = state[:, list(self.cfg.state_cols)]                           # (B, S): z and opening by default
+        state = state[:, list(self.cfg.state_cols)]                           # (B, S): all 4 by default
         pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
         cond = self.cond_proj(cond)                                           # (B, T, d)
         kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
@@ -815,15 +816,15 @@ class Generator:
 
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
-             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0):
+             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
     mode "latent":   <|start_of_thinking|>, n_think latent passes, <|end_of_thinking|> (Stages II and III).
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
-    noise_scale: 1 samples the learned distribution, 0 integrates from its centre); otherwise from greedy FAST
-    decoding.
+    noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
+    the DiT's cfg.flow_steps); otherwise from greedy FAST decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text}.
     """
     if mode not in ("explicit", "latent", "nocot"):
@@ -853,7 +854,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
-        out["actions"] = dit.sample(noise, state, cond, pad)[0]
+        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

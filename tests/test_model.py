@@ -229,6 +229,9 @@ def test_dit_sampler_with_per_chunk_caches_matches_plain_euler_steps():
         assert torch.allclose(dit.sample(noise, state, garbage, pad), dit.sample(noise, state, cond, pad), atol=1e-6)
         one = dit.sample(noise[1:2], state[1:2], cond[1:2, :4], pad[1:2, :4])   # row 1 without its padding
         assert torch.allclose(one, dit.sample(noise, state, cond, pad)[1:2], atol=1e-6)
+        zero = torch.zeros_like(noise)      # eval's default: one step from zero noise is the velocity at tau = 0,
+        assert torch.allclose(dit.sample(zero, state, cond, pad, 1),      # the DiT's estimate of E[a - eps] = E[a]
+                              dit(zero, torch.zeros(3), state, cond, pad), atol=1e-6)
 
 
 def test_kv_cached_generation_matches_the_training_forward():
@@ -305,11 +308,12 @@ def test_grounding_head_maps_each_visual_token_to_its_own_cells():
 
 def test_dit_reads_only_its_state_columns():
     torch.manual_seed(0)
-    dit = ActionExpert(DiTConfig(d_cond=8, d_model=16, n_layer=2, n_head=2, horizon=4, n_future=1)).eval()
+    dit = ActionExpert(DiTConfig(d_cond=8, d_model=16, n_layer=2, n_head=2, horizon=4, n_future=1,
+                                 state_cols=(2, 3))).eval()
     a, tau, cond, pad = torch.randn(2, 4, 4), torch.rand(2), torch.randn(2, 3, 8), torch.zeros(2, 3, dtype=torch.bool)
     state = torch.rand(2, 4)
     moved, lifted = state.clone(), state.clone()
-    moved[:, :2] += 0.5                                   # x, y: not read by the default DiT (z and opening only)
+    moved[:, :2] += 0.5                                   # x, y: not read by a DiT of z and opening only
     lifted[:, 2] += 0.5
     with torch.no_grad():
         v = dit(a, tau, state, cond, pad)

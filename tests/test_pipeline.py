@@ -66,6 +66,23 @@ def test_zero_noise_makes_the_dit_policy_deterministic(quick_root):
     assert not np.allclose(chunks[1.0, 0], chunks[1.0, 1]), "unit noise: two seeds sample two chunks"
 
 
+def test_policy_takes_the_euler_steps_it_is_given(quick_root):
+    import sim
+    env = sim.PickPlaceEnv("single")
+    obs, info = env.reset(seed=ev.data.EVAL_SEED_START)
+    env.close()
+    ck = os.path.join(quick_root, "runs", "stage3", "ckpt.pt")
+    chunk = {}
+    for steps, seed in ((1, 0), (1, 1), (4, 0)):
+        policy = ev.Policy(ck, flow_steps=steps, seed=seed)
+        policy.reset(info["instruction"])
+        chunk[steps, seed] = policy.chunk(obs)[0]
+    assert np.array_equal(chunk[1, 0], chunk[1, 1]), "from zero noise one step is deterministic"
+    assert not np.allclose(chunk[1, 0], chunk[4, 0]), "4 Euler steps integrate further than the first velocity"
+    with pytest.raises(ValueError, match="flow_steps"):
+        ev.Policy(ck, flow_steps=0)
+
+
 def test_takeover_data_from_a_trained_policy_load_as_a_dataset(quick_root, tmp_path):
     out = str(tmp_path / "takeover.npz")
     ev.main(["--takeover", out, "--ckpt", os.path.join(quick_root, "runs", "stage3", "ckpt.pt"), "--episodes", "2"])
