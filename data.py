@@ -601,6 +601,9 @@ def fast_report(path, horizon=HORIZON):
               f"({len(held)} chunks)")
 
 
+BATCH_TARGET_MS = 20.0     # a batch of 32 must cost far less than a training step (about 150-350 ms on 2 cores)
+
+
 def bench_batch(path, batch_size=32, n=200):
     d = load_dataset(path)
     tok, fast = build_tokenizers(d)
@@ -614,7 +617,8 @@ def bench_batch(path, batch_size=32, n=200):
         for _ in range(n):
             b = ds.batch(rng.integers(0, len(ds), batch_size))
         ms = 1000 * (time.perf_counter() - t0) / n
-        print(f"{mode}: batch of {batch_size} in {ms:.2f} ms (length {b['tokens'].shape[1]}); "
+        print(f"{mode}: batch of {batch_size} in {ms:.2f} ms (target < {BATCH_TARGET_MS:.0f} ms: "
+              f"{'met' if ms < BATCH_TARGET_MS else 'NOT met'}; length {b['tokens'].shape[1]}); "
               f"pre-tokenising {len(ds)} samples took {t_init:.1f}s")
 
 

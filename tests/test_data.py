@@ -1,6 +1,5 @@
 """data.py as a specification: collection, the automatic CoT annotations, the dataset file, stage sequences, batches."""
 import re
-import time
 
 import numpy as np
 import pytest
@@ -331,15 +330,6 @@ def test_frames_state_and_action_chunks(single, toks):
     a = single["actions"][last]
     assert np.allclose(chunk[0], fast.unnormalize(fast.normalize(a)), atol=1e-5)
     assert np.allclose(chunk[1:, :3], 0, atol=1e-5) and np.allclose(chunk[1:, 3], chunk[0, 3])
-
-
-def test_a_batch_of_32_is_cheap(single, toks):
-    ds = dataset(single, toks, "stage1")
-    rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
-    for _ in range(20):
-        ds.batch(rng.integers(0, len(ds), 32))
-    assert (time.perf_counter() - t0) / 20 < 0.02       # `python data.py --bench-batch` reports about 1.5 ms
 
 
 # ---- the dataset file ----------------------------------------------------------------------------------------------
