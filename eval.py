@@ -174,10 +174,10 @@ def family(task):
     return f"{task.names[task.targets[0]].split()[1]} -> {task.names[task.container].split()[1]}"
 
 
-GRASP_TOL = 0.025        # "reached": the end effector within 2.5 cm of the first target, where the expert holds it
+GRASP_TOL = sim.HOLD_DIST   # "reached": the end effector within 2.5 cm of the target, where the expert holds it
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
 MARKS = ("reached", "lifted", "success")   # rollout()'s marks, in the order an episode passes them
-LONG_MARKS = ("reached", "lifted", "placed", "reached 2nd", "lifted 2nd", "success")   # the same, with two targets
+LONG_MARKS = MARKS[:2] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[2:]   # the same, with two targets
 
 
 def rollout(policy, env, seed, perturb=None, frames_every=0):
@@ -291,7 +291,8 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     """What one action chunk at batch 1 is made of: median ms per part over `rounds` rounds (after a warm-up), every
     part timed once per round so that a busy machine slows all of them alike."""
     times, n_next = {}, model.cfg.n_img_next
-    instr, taus = torch.tensor([list(prompt)]), torch.arange(dit.cfg.flow_steps) / dit.cfg.flow_steps
+    k = dit.cfg.flow_steps
+    instr, taus = torch.tensor([list(prompt)]), torch.arange(k) / k
     noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
 
     def timed(name, fn):
@@ -314,9 +315,8 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
             cond, pad = g.condition()
             ctx = timed("DiT context, once per chunk (state token, cond_proj, cross k/v)",
                         lambda: dit.context(state, cond, pad))
-            k = dit.cfg.flow_steps
             mods = timed(f"DiT adaLN of the {k} tau(s), once per chunk", lambda: dit.timestep(taus))
-            for i in range(dit.cfg.flow_steps):
+            for i in range(k):
                 timed(f"DiT velocity, one Euler step (x{k})", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
             g = Generator(model, image, state, prompt)
             for _ in range(n_cot):
