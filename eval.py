@@ -513,14 +513,14 @@ def bbox_attention(ck, seeds, suite="single"):
         obs, info = env.reset(seed=seed)
         policy.reset(info["instruction"])
         cot = policy.chunk(obs)[1]
-        ids = policy.prompt + tok.encode(cot)
+        n_pre = model.cfg.n_vis + 1
+        ids = (policy.prompt + tok.encode(cot))[:model.cfg.max_len - n_pre]   # an untrained model may babble on
         batch = {"image": torch.as_tensor(obs["image"][None]), "instr": torch.tensor([policy.prompt]),
                  "state": torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
                  "tokens": torch.tensor([ids]), "types": torch.full((1, len(ids)), TEXT)}
         for blk in model.blocks:
             blk.keep_attn = True
         model(batch)
-        n_pre = model.cfg.n_vis + 1
         queries = [n_pre + p - 1 for p, i in enumerate(ids) if i in loc_ids]   # the positions that predict them
         att = torch.stack([blk.attn[0, :, queries, :model.cfg.n_vis] for blk in model.blocks]) if queries else None
         for blk in model.blocks:
