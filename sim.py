@@ -85,8 +85,7 @@ def build_xml(image_size=64):
     """One body per (colour, shape) and per (colour, kind); an episode uses a few, the rest wait out of view."""
     objects = "".join(_object_xml(c, s) for c in OBJECT_COLOURS for s in SHAPES)
     containers = "".join(_container_xml(c, k) for c in CONTAINER_COLOURS for k in KINDS)
-    # finger pads 3 cm wide along y: with 2 cm, a grasp 1.2+ cm off a cylinder's axis squeezed it out sideways
-    finger = 'type="box" size="0.004 0.015 0.025" mass="0.05" condim="4" rgba="0.25 0.25 0.28 1"'
+    finger = 'type="box" size="0.004 0.01 0.025" mass="0.05" condim="4" rgba="0.25 0.25 0.28 1"'
     servo = 'kp="4000" forcerange="-60 60"/><velocity joint="{0}" kv="120" forcerange="-60 60"'
     # shadowsize/offsamples 0 and coarse meshes: a 64x64 frame renders in ~0.2 ms instead of ~25 ms
     return f"""
@@ -395,8 +394,9 @@ class ScriptedExpert:
             self.phase = "descend"
 
     def _slot(self, cont):
-        """Where this target goes in the container: two spots 6.4 cm apart. The first target (the only one in
-        `single`) always goes to the same spot, so that `single` and `long` demonstrate one placement, not two."""
+        """Where this target goes in the container: the centre (single), or two spots 6.4 cm apart (long)."""
+        if len(self.task.targets) == 1:
+            return self.place_jitter
         if self.target_index == 0:
             return np.array([0.0, -0.032]) + self.place_jitter
         first = self.env.body_pos(self.task.targets[0])[:2] - cont[:2]

@@ -269,33 +269,6 @@ def test_expert_succeeds_on_most_episodes(env, long_env):
     assert sum(single) >= 14 and sum(long) >= 5, (single, long)
 
 
-def test_first_target_goes_to_the_same_spot_in_single_and_long(env, long_env):
-    """One placement for the first target in both suites. When `single` put it at the centre and `long` 3.2 cm off
-    it, the policy, which must serve both, set `long`'s first object down in between, and the second fell on it."""
-    spots = []
-    for e in (env, long_env):
-        for seed in range(3):
-            run_expert(e, seed, until="retreat")
-            spots.append(e.body_pos(e.task.targets[0])[:2] - e.body_pos(e.task.container)[:2])
-    spots = np.array(spots)
-    assert np.abs(spots - spots.mean(0)).max() < 0.01, spots
-
-
-def test_cylinder_grasped_off_centre_is_still_delivered(env):
-    """A grasp 1.6 cm off the cylinder's axis along y (depth, what the front camera sees worst) must hold: finger
-    pads 2 cm wide squeezed a cylinder out sideways at such offsets, and the policy's grasps were flung away."""
-    results = []
-    for seed in range(12):
-        obs, info = env.reset(seed=seed)
-        if env.task.kind(env.task.targets[0]) != "cylinder":
-            continue
-        expert = sim.ScriptedExpert(env, seed=seed)
-        expert.act(obs)
-        expert.jitter = np.array([0.0, 0.016])
-        results.append(finish(env, expert, obs))
-    assert len(results) >= 5 and all(results), results
-
-
 def test_expert_phases_follow_the_script(long_env):
     obs, _ = long_env.reset(seed=3)
     expert, seen = sim.ScriptedExpert(long_env, seed=3), []

@@ -30,7 +30,9 @@ def stage1_run(sim_dataset, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("runs") / "stage1")
     # no grounding questions here (they slow a tiny model's first hundreds of steps); test_stage1_grounding_questions
     # trains on them
-    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "400", "--lr", "3e-3", "--log-every", "10",
+    # 600 steps: at 400 this tiny model had only begun to read its image (L_bbox 0.693 own against 0.720 shuffled,
+    # and 1.5% apart on data of a slightly changed sim); at 600, 0.483 against 0.552
+    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "600", "--lr", "3e-3", "--log-every", "10",
                           "--qa-batch", "0", *SMALL])
     return out
 
@@ -46,7 +48,7 @@ def stage2_run(sim_dataset, stage1_run):
 
 def test_stage1_every_loss_term_falls(stage1_run):
     rows = metrics(stage1_run)
-    assert rows[-1]["step"] == 400
+    assert rows[-1]["step"] == 600
     for key, ratio in (("L_cot", 0.6), ("L_act_dis", 0.75), ("L_vis", 0.75), ("L_ground", 0.5)):
         first, last = first_last(rows, key)
         assert last < ratio * first, f"{key}: {first:.3f} -> {last:.3f}"
@@ -58,7 +60,7 @@ def test_stage1_bbox_is_read_from_the_image(stage1_run):
     Stage I at its end). A model that found a shortcut around the image would score the same on both."""
     with open(os.path.join(stage1_run, "image_reliance.json")) as f:
         r = json.load(f)
-    assert r["L_bbox"]["shuffled"] > 1.02 * r["L_bbox"]["own"], r["L_bbox"]
+    assert r["L_bbox"]["shuffled"] > 1.05 * r["L_bbox"]["own"], r["L_bbox"]
     assert r["L_cot"]["shuffled"] > r["L_cot"]["own"], r["L_cot"]
 
 
