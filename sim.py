@@ -38,6 +38,7 @@ TABLE_XY = np.array([0.21, 0.19])   # every object and container lies inside |x|
 FINGER_OPEN = 0.036                 # half-gap of the open fingers: object half-width + 1.1 cm of clearance
 FINGER_SPEED = FINGER_OPEN / 3      # the fingers close in about 3 steps, so "closing" is visible in the data
 HALF = 0.025                        # objects are 5 cm cubes and 5 cm x 5 cm cylinders: 6+ px wide at 64x64
+FINGER_PAD = 0.01                   # half-width of a finger pad along y (README, "Fourth round", measures 0.015)
 RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15), "blue": (0.12, 0.25, 0.9),
        "yellow": (0.95, 0.8, 0.05), "white": (0.92, 0.92, 0.92)}
 OBJECT_COLOURS, SHAPES = ("red", "green", "blue", "yellow"), ("cube", "cylinder")
@@ -85,7 +86,7 @@ def build_xml(image_size=64):
     """One body per (colour, shape) and per (colour, kind); an episode uses a few, the rest wait out of view."""
     objects = "".join(_object_xml(c, s) for c in OBJECT_COLOURS for s in SHAPES)
     containers = "".join(_container_xml(c, k) for c in CONTAINER_COLOURS for k in KINDS)
-    finger = 'type="box" size="0.004 0.01 0.025" mass="0.05" condim="4" rgba="0.25 0.25 0.28 1"'
+    finger = f'type="box" size="0.004 {FINGER_PAD} 0.025" mass="0.05" condim="4" rgba="0.25 0.25 0.28 1"'
     servo = 'kp="4000" forcerange="-60 60"/><velocity joint="{0}" kv="120" forcerange="-60 60"'
     # shadowsize/offsamples 0 and coarse meshes: a 64x64 frame renders in ~0.2 ms instead of ~25 ms
     return f"""
