@@ -90,14 +90,17 @@ class Policy:
     def reset(self, instruction):
         self.prompt, self.queue = data.prompt_ids(self.tok, instruction), []
 
-    def chunk(self, obs):
-        """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
+    def query(self, obs):
+        """One call of model.generate on this observation: its whole output dict."""
         image = torch.as_tensor(obs["image"][None]).to(self.device)
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
-        H = self.dcfg["horizon"]
-        out = generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
-                       dit=self.dit, action_shape=(H, 4), generator=self.gen, noise_scale=self.noise_scale,
-                       flow_steps=self.flow_steps)
+        return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
+                        dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
+                        noise_scale=self.noise_scale, flow_steps=self.flow_steps)
+
+    def chunk(self, obs):
+        """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
+        out, H = self.query(obs), self.dcfg["horizon"]
         if out["actions"] is not None:
             a = out["actions"].cpu().numpy()
         else:
@@ -512,15 +515,15 @@ def bbox_attention(ck, seeds, suite="single"):
     for seed in seeds:
         obs, info = env.reset(seed=seed)
         policy.reset(info["instruction"])
-        cot = policy.chunk(obs)[1]
-        n_pre = model.cfg.n_vis + 1
-        ids = (policy.prompt + tok.encode(cot))[:model.cfg.max_len - n_pre]   # an untrained model may babble on
+        q = policy.query(obs)
+        cot, ids = q["cot"], policy.prompt + q["cot_ids"]     # the ids as generated, not re-encoded from text
         batch = {"image": torch.as_tensor(obs["image"][None]), "instr": torch.tensor([policy.prompt]),
                  "state": torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
                  "tokens": torch.tensor([ids]), "types": torch.full((1, len(ids)), TEXT)}
         for blk in model.blocks:
             blk.keep_attn = True
         model(batch)
+        n_pre = model.cfg.n_vis + 1
         queries = [n_pre + p - 1 for p, i in enumerate(ids) if i in loc_ids]   # the positions that predict them
         att = torch.stack([blk.attn[0, :, queries, :model.cfg.n_vis] for blk in model.blocks]) if queries else None
         for blk in model.blocks:

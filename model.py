@@ -825,7 +825,8 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
     the DiT's cfg.flow_steps); otherwise from greedy FAST decoding.
-    Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text}.
+    Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
+    "cot_ids": the CoT's token ids as generated}.
     """
     if mode not in ("explicit", "latent", "nocot"):
         raise ValueError(f"unknown mode {mode!r}: use 'explicit', 'latent' or 'nocot'")
@@ -850,7 +851,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
             g.feed([nxt], [TEXT])
         if nxt_ids:
             g.feed(nxt_ids, nxt_types)
-    out = {"cot": tok.decode(cot), "fast": None, "actions": None}
+    out = {"cot": tok.decode(cot), "cot_ids": cot, "fast": None, "actions": None}
     if dit is not None:
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
