@@ -1,9 +1,11 @@
-"""eval.py's measuring instruments: perturbations, effective rank, intervals, PNG output."""
+"""The measuring instruments of eval.py and diagnostics.py: perturbations, intervals, funnels, effective rank, PNG
+output, image and action reliance, BBox parsing."""
 import struct
 import zlib
 
 import numpy as np
 
+import diagnostics as dg
 import eval as ev
 
 
@@ -47,9 +49,9 @@ def test_effective_rank_of_known_matrices():
     Q, _ = np.linalg.qr(rng.normal(size=(50, 50)))
     for r in (1, 3, 10):
         M = Q[:, :r] @ np.eye(r) @ Q[:r]                       # r equal singular values
-        assert np.isclose(ev.effective_rank(M), r, atol=1e-6)
+        assert np.isclose(dg.effective_rank(M), r, atol=1e-6)
     M = Q[:, :2] @ np.diag([1.0, 1e-9]) @ Q[:2]              # one dominant direction
-    assert ev.effective_rank(M) < 1.01
+    assert dg.effective_rank(M) < 1.01
 
 
 def test_wilson_interval_contains_the_rate_and_shrinks_with_n():
@@ -63,7 +65,7 @@ def test_wilson_interval_contains_the_rate_and_shrinks_with_n():
 def test_png_writer_round_trips(tmp_path):
     img = np.random.default_rng(0).integers(0, 256, (7, 5, 3)).astype(np.uint8)
     path = tmp_path / "x.png"
-    ev.write_png(str(path), img)
+    dg.write_png(str(path), img)
     raw = path.read_bytes()
     assert raw[:8] == b"\x89PNG\r\n\x1a\n"
     w, h = struct.unpack(">II", raw[16:24])
@@ -110,13 +112,13 @@ def test_action_reliance_tells_which_inputs_the_dit_uses(sim_dataset):
         for p in [*model.parameters(), *dit.parameters()]:
             if p.dim() > 1:
                 p.normal_(0, 0.3)
-    uses = ev.action_reliance((model, dit, tok, fast, dcfg, "stage3"), sim_dataset, n=32)
+    uses = dg.action_reliance((model, dit, tok, fast, dcfg, "stage3"), sim_dataset, n=32)
     assert abs(uses["shuffled images"] - uses["own"]) > 1e-4 and abs(uses["shuffled DiT state"] - uses["own"]) > 1e-4
     with torch.no_grad():            # a blind encoder and a DiT that ignores its state
         model.vision.proj[0].weight.zero_()
         model.vision.proj[0].bias.zero_()
         dit.state_in.weight.zero_()
-    ignores = ev.action_reliance((model, dit, tok, fast, dcfg, "stage3"), sim_dataset, n=32)
+    ignores = dg.action_reliance((model, dit, tok, fast, dcfg, "stage3"), sim_dataset, n=32)
     assert abs(ignores["shuffled images"] - ignores["own"]) < 1e-6
     assert abs(ignores["shuffled DiT state"] - ignores["own"]) < 1e-6
 
@@ -131,11 +133,11 @@ def test_shuffled_images_go_to_other_samples():
 
 
 def test_bbox_parsing_and_iou():
-    assert np.allclose(ev.parse_bbox("Subtask: x. BBox: [<loc0><loc16><loc31><loc63>]. Reasoning: y."),
+    assert np.allclose(dg.parse_bbox("Subtask: x. BBox: [<loc0><loc16><loc31><loc63>]. Reasoning: y."),
                        [0.5 / 64, 16.5 / 64, 31.5 / 64, 63.5 / 64])
-    assert ev.parse_bbox("BBox: [<loc0><loc16><loc31>].") is None
-    assert ev.iou([0, 0, 0.5, 0.5], [0, 0, 0.5, 0.5]) == 1.0 and ev.iou([0, 0, 0.1, 0.1], [0.2, 0.2, 0.3, 0.3]) == 0
-    assert np.isclose(ev.iou([0, 0, 0.2, 0.1], [0.1, 0, 0.3, 0.1]), 1 / 3)
+    assert dg.parse_bbox("BBox: [<loc0><loc16><loc31>].") is None
+    assert dg.iou([0, 0, 0.5, 0.5], [0, 0, 0.5, 0.5]) == 1.0 and dg.iou([0, 0, 0.1, 0.1], [0.2, 0.2, 0.3, 0.3]) == 0
+    assert np.isclose(dg.iou([0, 0, 0.2, 0.1], [0.1, 0, 0.3, 0.1]), 1 / 3)
 
 
 class _ExpertPolicy:
@@ -183,8 +185,58 @@ def test_long_funnel_marks_the_second_target_apart():
     import sim
     env = sim.PickPlaceEnv("long")
     ok, _, _, _, marks = ev.rollout(_ExpertPolicy(env), env, ev.data.EVAL_SEED_START)
-    assert ok and tuple(marks) == ev.LONG_MARKS and all(marks.values())
+    assert ok and tuple(marks) == ev.LONG_MARKS + ev.LONG_CAUSES
+    assert all(marks[m] for m in ev.LONG_MARKS) and not any(marks[c] for c in ev.LONG_CAUSES), marks
     ok, _, _, _, marks = ev.rollout(_FirstOnly(env), env, ev.data.EVAL_SEED_START)
     assert not ok and marks == {"reached": True, "lifted": True, "placed": True, "reached 2nd": False,
-                                "lifted 2nd": False, "success": False}
+                                "lifted 2nd": False, "success": False, **dict.fromkeys(ev.LONG_CAUSES, False)}
+    env.close()
+
+
+class _SecondFirst(_ExpertPolicy):
+    """The expert with the two targets in the wrong order: the second-named object first."""
+    def act(self, obs):
+        task = self.env.task
+        named, task.targets = task.targets, task.targets[::-1]
+        try:
+            return self.expert.act(obs)
+        finally:
+            task.targets = named
+
+
+class _Teleports:
+    """Puts the targets where `where` says at its first step (index -> xyz given the container's position), then holds
+    still, open."""
+    def __init__(self, env, where):
+        self.env, self.where = env, where
+
+    def reset(self, instruction):
+        self.t = 0
+
+    def act(self, obs):
+        if self.t == 0:
+            cont = self.env.body_pos(self.env.task.container)
+            for i, xyz in self.where.items():
+                self.env.place(self.env.task.targets[i], xyz(cont))
+        self.t += 1
+        return np.array([0, 0, 0, -1.0], np.float32)
+
+
+def test_long_failure_causes_are_told_apart():
+    """Each cause of a failed `long` episode is marked when it happens and only then."""
+    import sim
+    env = sim.PickPlaceEnv("long")
+    seed = ev.data.EVAL_SEED_START
+    _, _, _, _, marks = ev.rollout(_SecondFirst(env), env, seed)
+    assert marks["2nd first"] and marks["lifted 2nd"] and not marks["stacked"] and not marks["off table"], marks
+    low, high = 0.032, 0.09          # heights of a target's centre above the container: on its base, above another
+    on_top = {0: lambda c: c + [0, 0, low], 1: lambda c: c + [0, 0, high]}
+    _, _, _, _, marks = ev.rollout(_Teleports(env, on_top), env, seed)
+    assert marks["stacked"] and not marks["off table"] and not marks["success"], marks   # (it also rose before the 1st)
+    side_by_side = {0: lambda c: c + [0, -0.032, low], 1: lambda c: c + [0, 0.032, low]}
+    ok, _, _, _, marks = ev.rollout(_Teleports(env, side_by_side), env, seed)
+    assert ok and not any(marks[c] for c in ev.LONG_CAUSES), marks
+    off_table = {1: lambda c: np.array([sim.TABLE_XY[0] + 0.1, 0, 0.03])}
+    _, _, _, _, marks = ev.rollout(_Teleports(env, off_table), env, seed)
+    assert marks["off table"] and not marks["stacked"] and not marks["2nd first"], marks
     env.close()

@@ -1,0 +1,381 @@
+"""diagnostics.py: what a trained model uses, where it looks, how its latents lie, and how fast its parts are.
+
+eval.py asks whether the policy succeeds; this file asks why, and what it costs. A falling loss proves nothing about
+what the model uses (README, "Choosing the grounding recipe"), so every measure here compares a model with itself:
+its loss with each input shuffled across the batch (`action_reliance`; `stage1_explicit.image_reliance` for the
+VLM's losses), its BBox at t = 0 before anything has moved (`bbox_at_start`), and the attention of the positions
+that write the BBox (`bbox_attention`). The latent analysis is the paper's figure "Effect of EMA on latent text token
+distributions" (effective rank) and a PCA of the thinking latents by role. `bench_model` times the training steps
+and the parts of one action chunk on untrained weights. The commands are eval.py's:
+
+    python eval.py --grounding --ckpt runs/stage1/ckpt.pt          # image reliance per loss, BBox IoU at t = 0
+    python eval.py --action-reliance --ckpt runs/stage3/ckpt.pt --data data/val.npz
+    python eval.py --bench-model                                   # training steps, parts of one chunk, every mode
+"""
+import os
+import re
+import struct
+import time
+import zlib
+
+import numpy as np
+import torch
+
+import data
+import sim
+from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
+                   count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
+from stage1_explicit import derangement, shuffle_images
+from stage3_flow import dit_condition
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# What the acting model uses: L_act_con with each input shuffled across the batch
+# ----------------------------------------------------------------------------------------------------------------
+@torch.no_grad()
+def action_reliance(ck, dataset, n=256, seed=0):
+    """What does the DiT act on? L_act_con of a Stage III checkpoint on n samples of `dataset` (a path or a loaded
+    dataset) with everything its own, with the images (current and future) shuffled across the batch, and with the
+    DiT's state shuffled; the same noise and flow times in all three. A loss that rises is an input the action uses.
+    ck: a path, a checkpoint dict, or a (model, dit, tok, fast, data_config, sequence mode) tuple."""
+    if isinstance(ck, tuple):
+        model, dit, tok, fast, dcfg, mode = ck
+    else:
+        ck = load_checkpoint(ck, "stage3") if isinstance(ck, str) else ck
+        model, (tok, fast), dcfg, mode = build_model(ck), load_tokenizers(ck), ck["data_config"], ck["mode"]
+        dit = ActionExpert(DiTConfig(**ck["dit_config"]))
+        dit.load_state_dict(ck["dit"])
+    model.eval(), dit.eval()
+    d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
+    ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"], horizon=dcfg["horizon"])
+    b = ds.random_batch(n, seed)
+    perm = derangement(len(b["state"]), seed)
+
+    def loss(batch, state):
+        torch.manual_seed(seed)
+        cond, pad = dit_condition(model, batch)
+        return flow_matching_loss(dit, batch["actions"], state, cond, pad).item()
+    return {"own": loss(b, b["state"]), "shuffled images": loss(shuffle_images(b, seed), b["state"]),
+            "shuffled DiT state": loss(b, b["state"][perm])}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Grounding: the BBox at t = 0, answers to grounding questions, where the BBox positions look
+# ----------------------------------------------------------------------------------------------------------------
+BBOX_RE = re.compile(r"BBox: \[(<loc\d+>)(<loc\d+>)(<loc\d+>)(<loc\d+>)\]")
+
+
+def parse_bbox(cot):
+    """The [x1 y1 x2 y2] of "BBox: [<loc..>x4]" in a decoded CoT, or None if the model wrote no well-formed box."""
+    m = BBOX_RE.search(cot)
+    return None if m is None else np.array([loc_value(w) for w in m.groups()])
+
+
+def iou(a, b):
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+@torch.no_grad()
+def answer(policy, obs, question, max_len=24):
+    """Greedy answer of a model to a grounding question ("where is the red cube") about one observation."""
+    g = Generator(policy.model, torch.as_tensor(obs["image"][None]),
+                  torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
+                  data.prompt_ids(policy.tok, question))
+    out = []
+    for _ in range(max_len):
+        nxt = int(g.logits().argmax())
+        if nxt in (policy.tok.eos_id, policy.tok.img_next_id):
+            break
+        out.append(nxt)
+        g.feed([nxt], [TEXT])
+    return policy.tok.decode(out)
+
+
+def box_scores(pairs):
+    """[(decoded box or None, true box)] -> {'iou', 'hit' (IoU >= 0.5), 'centre_err' (image widths), 'n'}; a missing
+    or malformed box counts as IoU 0 and centre error 1."""
+    ious = np.array([0.0 if b is None else iou(b, t) for b, t in pairs])
+    errs = [1.0 if b is None else float(np.linalg.norm((b[:2] + b[2:] - t[:2] - t[2:]) / 2)) for b, t in pairs]
+    return {"iou": float(ious.mean()), "hit": float((ious >= 0.5).mean()), "centre_err": float(np.mean(errs)),
+            "n": len(pairs)}
+
+
+@torch.no_grad()
+def bbox_at_start(policy, suite="single", episodes=100, split="train"):
+    """Grounding before anything has moved: on `episodes` evaluation seeds, decode the explicit CoT of a Stage I model
+    (policy: an eval.Policy in explicit mode) at t = 0 and compare its BBox with env.bbox of the first target; and ask
+    it "where is the {first distractor object}" (a grounding question, data.GroundingQuestions) and compare with that
+    one's box.
+    Returns {"target": box_scores, "distractor": box_scores}."""
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+    target, distractor = [], []
+    for i in range(episodes):
+        obs, info = env.reset(seed=data.EVAL_SEED_START + i)
+        task = info["task"]
+        policy.reset(info["instruction"])
+        target.append((parse_bbox(policy.chunk(obs)[1]), env.bbox(task.targets[0])))
+        other = next(n for n in task.distractors if n.startswith("obj"))
+        cot = answer(policy, obs, data.QUESTIONS[0].format(task.names[other]))
+        distractor.append((parse_bbox(cot), env.bbox(other)))
+    env.close()
+    return {"target": box_scores(target), "distractor": box_scores(distractor)}
+
+
+@torch.no_grad()
+def bbox_attention(policy, seeds, suite="single"):
+    """Where does the model look when it writes the BBox? For each evaluation seed at t = 0: decode the explicit CoT,
+    run it once more with the attention weights kept, and average, over layers, heads and the positions that predict
+    the four location words, the attention to the image tokens. Returns [(image, (g, g) attention map, decoded box,
+    true box)]. policy: an eval.Policy in explicit mode."""
+    model, tok = policy.model, policy.tok
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT)
+    loc_ids = {tok.ids[w] for w in LOC_WORDS}
+    g = model.vision.grid
+    out = []
+    for seed in seeds:
+        obs, info = env.reset(seed=seed)
+        policy.reset(info["instruction"])
+        q = policy.query(obs)
+        cot, ids = q["cot"], policy.prompt + q["cot_ids"]     # the ids as generated, not re-encoded from text
+        batch = {"image": torch.as_tensor(obs["image"][None]), "instr": torch.tensor([policy.prompt]),
+                 "state": torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
+                 "tokens": torch.tensor([ids]), "types": torch.full((1, len(ids)), TEXT)}
+        for blk in model.blocks:
+            blk.keep_attn = True
+        model(batch)
+        n_pre = model.cfg.n_vis + 1
+        queries = [n_pre + p - 1 for p, i in enumerate(ids) if i in loc_ids]   # the positions that predict them
+        att = torch.stack([blk.attn[0, :, queries, :model.cfg.n_vis] for blk in model.blocks]) if queries else None
+        for blk in model.blocks:
+            blk.keep_attn, blk.attn = False, None
+        amap = np.zeros((g, g)) if att is None else att.mean((0, 1, 2)).reshape(g, g).numpy()
+        out.append((obs["image"], amap, parse_bbox(cot), env.bbox(info["task"].targets[0])))
+    env.close()
+    return out
+
+
+def draw_box(img, box, rgb):
+    """Outline a normalised [x1 y1 x2 y2] box on an image in place."""
+    H, W = img.shape[:2]
+    x1, y1, x2, y2 = (np.clip(np.array(box) * [W, H, W, H], 0, [W - 1, H - 1, W - 1, H - 1])).astype(int)
+    img[y1, x1:x2 + 1] = img[y2, x1:x2 + 1] = rgb
+    img[y1:y2 + 1, x1] = img[y1:y2 + 1, x2] = rgb
+
+
+def attention_png(path, frames, scale=4):
+    """bbox_attention's frames -> one PNG: each frame darkened where the BBox positions do not look (brightness =
+    attention, the most attended cell at full brightness), the true box in green and the decoded box in yellow."""
+    tiles = []
+    for image, amap, box, true in frames:
+        big = image.repeat(scale, 0).repeat(scale, 1).astype(np.float64)
+        heat = np.kron(amap / max(amap.max(), 1e-9), np.ones((big.shape[0] // amap.shape[0],) * 2))
+        tile = (big * (0.15 + 0.85 * heat[..., None])).clip(0, 255).astype(np.uint8)
+        draw_box(tile, true, (0, 255, 0))
+        if box is not None:
+            draw_box(tile, box, (255, 255, 0))
+        tiles.append(tile)
+    write_png(path, frame_strip([tiles], scale=1))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Latent analysis: effective rank of img_next latents; PCA of the thinking latents by role
+# ----------------------------------------------------------------------------------------------------------------
+def effective_rank(M, eps=1e-12):
+    """Roy & Vetterli (2007): exp of the entropy of the normalised singular values of M (N, d)."""
+    s = np.linalg.svd(np.asarray(M, np.float64), compute_uv=False)
+    p = s / max(s.sum(), eps)
+    p = p[p > eps]
+    return float(np.exp(-(p * np.log(p)).sum()))
+
+
+@torch.no_grad()
+def collect_latents(ck, dataset_path, n=256, seed=0):
+    """Hidden states of a Stage II/III model on n training samples: img_next latents (n * 16, d), the three
+    thinking latents (n, 3, d) and the instruction tokens' states (m, d)."""
+    ck = load_checkpoint(ck) if isinstance(ck, str) else ck
+    model = build_model(ck).eval()
+    tok, fast = load_tokenizers(ck)
+    dcfg = ck["data_config"]
+    mode = "stage3" if ck["stage"] in ("stage2", "stage3") and dcfg["cot"] == "explicit" else "stage1"
+    ds = data.SequenceDataset(data.load_dataset(dataset_path), tok, fast, mode=mode, img_next=dcfg["img_next"],
+                              actions=False, horizon=dcfg["horizon"], future=dcfg["future"])
+    batch = ds.random_batch(n, seed)
+    h, types = model(batch)
+    out = {"img_next": h[types == IMG_NEXT].numpy()}
+    if (types == THINK).any():
+        out["thinking"] = torch.stack(model.latents, 1).numpy()           # (n, 3, d): subtask, bbox, reasoning
+    n_pre = model.cfg.n_vis + 1
+    text = (types[:, n_pre:] == TEXT) & ~batch["cot_mask"]
+    out["instruction"] = h[:, n_pre:][text].numpy()
+    return out
+
+
+def pca_2d(X):
+    X = X - X.mean(0)
+    _, _, vt = np.linalg.svd(X, full_matrices=False)
+    return X @ vt[:2].T
+
+
+def latent_figure(ck_path, dataset, path, n=200):
+    lat = collect_latents(ck_path, dataset, n)
+    groups = {"instruction": lat["instruction"][:: max(1, len(lat["instruction"]) // (3 * n))]}
+    for j, role in enumerate(("subtask", "bbox", "reasoning")):
+        groups[role] = lat["thinking"][:, j]
+    names = list(groups)
+    xy = pca_2d(np.concatenate([groups[g] for g in names]))
+    sizes = np.cumsum([0] + [len(groups[g]) for g in names])
+    scatter_png(path, {g: xy[a:b] for g, a, b in zip(names, sizes[:-1], sizes[1:])})
+    # how separated are the roles? nearest-centroid accuracy of the 3 roles in the full space
+    X = np.concatenate([groups[r] for r in ("subtask", "bbox", "reasoning")])
+    y = np.repeat(np.arange(3), len(groups["subtask"]))
+    cent = np.stack([X[y == i].mean(0) for i in range(3)])
+    acc = float((np.argmin(((X[:, None] - cent[None]) ** 2).sum(-1), 1) == y).mean())
+    return acc
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Model benchmark: training steps and one action chunk per mode, untrained weights (python eval.py --bench-model)
+# ----------------------------------------------------------------------------------------------------------------
+def _median_ms(fn, n):
+    fn()                                                       # warm-up
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
+    """What one action chunk at batch 1 is made of: median ms per part over `rounds` rounds (after a warm-up), every
+    part timed once per round so that a busy machine slows all of them alike."""
+    times, n_next = {}, model.cfg.n_img_next
+    k = dit.cfg.flow_steps
+    instr, taus = torch.tensor([list(prompt)]), torch.arange(k) / k
+    noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times.setdefault(name, []).append(1000 * (time.perf_counter() - t0))
+        return out
+    with torch.inference_mode():
+        for r in range(rounds + 1):
+            if r == 1:
+                times.clear()                                  # round 0 was the warm-up
+            timed("vision encoder (FiLM GRU, 4 convs, projector)", lambda: model.vision(image, instr))
+            g = timed("first pass: vision encoder + image, state and prompt tokens",
+                      lambda: Generator(model, image, state, list(prompt) + [tok.start_think_id], len(prompt)))
+            for _ in range(2):
+                timed("one thinking pass (x2)", lambda: g.think(1))
+            timed("last thinking pass + <|end_of_thinking|> + 16 img_next", lambda: g.feed(
+                [tok.think_id, tok.end_think_id] + [tok.img_next_id] * n_next, [THINK, TEXT] + [IMG_NEXT] * n_next,
+                latent_first=True))
+            cond, pad = g.condition()
+            ctx = timed("DiT context, once per chunk (state token, cond_proj, cross k/v)",
+                        lambda: dit.context(state, cond, pad))
+            mods = timed(f"DiT adaLN of the {k} tau(s), once per chunk", lambda: dit.timestep(taus))
+            for i in range(k):
+                timed(f"DiT velocity, one Euler step (x{k})", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
+            g = Generator(model, image, state, prompt)
+            for _ in range(n_cot):
+                timed("explicit: one CoT token pass (argmax + feed)", lambda: g.feed([int(g.logits().argmax())], [TEXT]))
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_steps=1):
+    """Forward+backward of a Stage I and a Stage II (k = 3) batch, the parts of one action chunk, and one action chunk
+    per inference mode (the modes interleaved, call by call, on the same observation).
+    The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
+    and FAST decoding for its mean FAST length: the real token counts of a trained model. flow_steps: the DiT's
+    Euler steps per chunk (eval.FLOW_STEPS, what Policy takes)."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    tok, fast = data.build_tokenizers(data_path)
+    model = build_model(ModelConfig(vocab_size=tok.vocab_size))
+    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model, flow_steps=flow_steps))
+    raw = data.load_dataset(data_path)
+    idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
+    res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
+    for name, mode in (("stage1", "stage1"), ("stage2_k3", ("stage2", 3))):
+        ds = data.SequenceDataset(raw, tok, fast, mode=mode)
+        batch = ds.batch(idx % len(ds))
+        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
+
+        def step():
+            model.zero_grad(set_to_none=True)
+            out = vlm_losses(model, batch)
+            (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
+        res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
+    res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
+    ds1 = data.SequenceDataset(raw, tok, fast, mode="stage1")
+    b = ds1.batch(np.arange(min(256, len(ds1))))
+    n_cot = int(b["cot_mask"].sum(1).float().mean()) - 1      # minus the end-of-CoT <img_next> target
+    n_act = int(b["act_mask"].sum(1).float().mean()) - 1      # minus EOS
+    res.update(mean_cot_tokens=n_cot, mean_fast_tokens=n_act)
+    model.eval(), dit.eval()
+    prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
+    image, state = b["image"][:1], b["state"][:1]
+    res.update({f"part: {k}": v for k, v in chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, n).items()})
+    modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
+             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
+    times = {name: [] for name in modes}
+    for i in range(n_calls + 1):
+        for name, kw in modes.items():
+            t0 = time.perf_counter()
+            generate(model, tok, image, state, prompt, **kw)
+            if i:                                              # call 0 is the warm-up
+                times[name].append(1000 * (time.perf_counter() - t0))
+    for name, t in times.items():
+        res[f"{name}_ms"], res[f"{name}_p90_ms"] = float(np.median(t)), float(np.percentile(t, 90))
+    res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
+    res["n_calls"] = n_calls
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# PNG output without extra packages
+# ----------------------------------------------------------------------------------------------------------------
+def write_png(path, img):
+    """uint8 (H, W, 3) -> PNG file (zlib, one filter byte per row)."""
+    img = np.ascontiguousarray(img, np.uint8)
+    h, w, _ = img.shape
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
+
+    def chunk(tag, payload):
+        return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload))
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+
+
+def frame_strip(rows, scale=2, gap=2):
+    """rows: list of lists of (H, W, 3) frames -> one image, a row per rollout."""
+    H, W = rows[0][0].shape[:2]
+    n = max(len(r) for r in rows)
+    out = np.full((len(rows) * (H * scale + gap), n * (W * scale + gap), 3), 255, np.uint8)
+    for i, r in enumerate(rows):
+        for j, f in enumerate(r):
+            y, x = i * (H * scale + gap), j * (W * scale + gap)
+            out[y:y + H * scale, x:x + W * scale] = f.repeat(scale, 0).repeat(scale, 1)
+    return out
+
+
+ROLE_RGB = {"subtask": (220, 50, 40), "bbox": (40, 140, 40), "reasoning": (40, 80, 220), "instruction": (170, 170, 170)}
+
+
+def scatter_png(path, groups, size=320, radius=2):
+    """groups: name -> (N, 2) points, drawn in ROLE_RGB colours (grey first, so the roles lie on top)."""
+    pts = np.concatenate(list(groups.values()))
+    lo, hi = pts.min(0), pts.max(0)
+    img = np.full((size, size, 3), 255, np.uint8)
+    for name in sorted(groups, key=lambda g: g != "instruction"):
+        uv = (groups[name] - lo) / np.maximum(hi - lo, 1e-9) * (size - 2 * radius - 8) + radius + 4
+        for u, v in uv.astype(int):
+            img[size - v - radius:size - v + radius + 1, u - radius:u + radius + 1] = ROLE_RGB[name]
+    write_png(path, img)
