@@ -126,6 +126,27 @@ def bbox_at_start(policy, suite="single", episodes=100, split="train"):
 
 
 @torch.no_grad()
+def subtask_at_start(policy, suite="long", episodes=100, split="train"):
+    """Does the CoT start with the right object? On `episodes` evaluation seeds at t = 0, decode the explicit CoT
+    (policy: an eval.Policy in explicit mode, or anything with reset(instruction) and query(obs) -> {"cot"}) and
+    read its Subtask: it names the first target alone ('first'), the second alone ('second', in `long`), or
+    anything else ('other': a mix such as the first's colour with the second's shape, a distractor, nothing).
+    Returns {'first', 'second', 'other'} as fractions and 'n'."""
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+    counts = dict.fromkeys(("first", "second", "other"), 0)
+    for i in range(episodes):
+        obs, info = env.reset(seed=data.EVAL_SEED_START + i)
+        task = info["task"]
+        policy.reset(info["instruction"])
+        subtask = policy.query(obs)["cot"].split("BBox")[0]
+        named = [task.names[n] in subtask for n in task.targets]
+        counts["first" if named == [True] + [False] * (len(named) - 1) else
+               "second" if named == [False, True] else "other"] += 1
+    env.close()
+    return {**{k: v / episodes for k, v in counts.items()}, "n": episodes}
+
+
+@torch.no_grad()
 def bbox_attention(policy, seeds, suite="single"):
     """Where does the model look when it writes the BBox? For each evaluation seed at t = 0: decode the explicit CoT,
     run it once more with the attention weights kept, and average, over layers, heads and the positions that predict

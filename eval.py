@@ -28,7 +28,7 @@ import torch
 import data
 import sim
 from diagnostics import (action_reliance, attention_png, bbox_at_start, bbox_attention, bench_model, collect_latents,
-                         effective_rank, frame_strip, latent_figure, write_png)
+                         effective_rank, frame_strip, latent_figure, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 
@@ -671,7 +671,8 @@ class Args:
     action_reliance: bool = False
     """for a Stage III --ckpt: its L_act_con on --data with own inputs, shuffled images and shuffled DiT state"""
     grounding: bool = False
-    """for a Stage I --ckpt: image reliance per loss on --data and the t = 0 BBox IoU on --episodes evaluation seeds"""
+    """for a Stage I --ckpt: image reliance per loss on --data, and on --episodes evaluation seeds of --suite the t = 0
+    BBox IoU and which target the t = 0 Subtask names"""
     data: str = "data/single.npz,data/long.npz"
     """dataset file(s) for --grounding's image reliance"""
     takeover: str = ""
@@ -709,9 +710,13 @@ def main(argv=None):
     if args.grounding:
         for k, v in image_reliance(args.ckpt, args.data).items():
             print(f"{k}: own images {v['own']:.3f}, shuffled {v['shuffled']:.3f} ({v['shuffled'] / v['own']:.2f}x)")
-        for k, v in bbox_at_start(Policy(args.ckpt, mode="explicit"), args.suite, args.episodes, args.split).items():
+        explicit = Policy(args.ckpt, mode="explicit")
+        for k, v in bbox_at_start(explicit, args.suite, args.episodes, args.split).items():
             print(f"t = 0 BBox of the {k}: mean IoU {v['iou']:.3f}, IoU >= 0.5 in {100 * v['hit']:.0f}%, "
                   f"centre error {v['centre_err']:.3f} (n = {v['n']})")
+        v = subtask_at_start(explicit, args.suite, args.episodes, args.split)
+        print(f"t = 0 Subtask names the first target in {100 * v['first']:.0f}%, the second in "
+              f"{100 * v['second']:.0f}%, something else in {100 * v['other']:.0f}% (n = {v['n']})")
         return
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)

@@ -1,5 +1,6 @@
 """The measuring instruments of eval.py and diagnostics.py: perturbations, intervals, funnels, effective rank, PNG
 output, image and action reliance, BBox parsing."""
+import re
 import struct
 import zlib
 
@@ -240,3 +241,33 @@ def test_long_failure_causes_are_told_apart():
     _, _, _, _, marks = ev.rollout(_Teleports(env, off_table), env, seed)
     assert marks["off table"] and not marks["stacked"] and not marks["2nd first"], marks
     env.close()
+
+
+
+class _NamesTarget:
+    """A stand-in for an explicit-CoT policy whose Subtask names the object phrase it is told to (0: the first named
+    in the instruction, 1: the second) or neither (the first's colour with the second's shape, as the Stage I model
+    often writes)."""
+    def __init__(self, which):
+        self.which = which
+
+    def reset(self, instruction):
+        import sim
+        self.objects = re.findall(rf"({'|'.join(sim.OBJECT_COLOURS)}) ({'|'.join(sim.SHAPES)})", instruction)
+
+    def query(self, obs):
+        import sim
+        named = [f"{c} {s}" for c, s in self.objects[:2]]
+        if self.which == "mix":    # the first's colour with the second's shape, or another object if that is one
+            (c1, _), (_, s2) = self.objects[:2]
+            name = next(n for n in [f"{c1} {s2}"] + [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES]
+                        if n not in named)
+        else:
+            name = named[self.which]
+        return {"cot": f"Subtask: reach toward the {name}. BBox: [<loc0><loc0><loc1><loc1>]."}
+
+
+def test_subtask_at_start_tells_which_target_the_cot_names():
+    for which, expect in ((0, "first"), (1, "second"), ("mix", "other")):
+        res = dg.subtask_at_start(_NamesTarget(which), "long", 6)
+        assert res[expect] == 1.0 and res["n"] == 6, (which, res)
