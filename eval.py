@@ -207,7 +207,6 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         if frames_every and t % frames_every == 0:
             frames.append(obs["image"])
         obs, _, terminated, truncated, info = env.step(policy.act(obs))
-        was_lifted = list(lifted)
         for i, name in enumerate(targets):
             p = env.body_pos(name)
             reached[i] = reached[i] or bool(np.linalg.norm(env.ee_pos() - p) < GRASP_TOL)
@@ -215,7 +214,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             causes["off table"] |= bool(np.any(np.abs(p[:2]) > sim.TABLE_XY + 0.05))
         if len(targets) > 1:
             placed = placed or (env.in_container(targets[0]) and not env.held(targets[0]))
-            causes["2nd first"] |= lifted[1] and not was_lifted[1] and not lifted[0]
+            causes["2nd first"] |= lifted[1] and not lifted[0]     # lifted marks never reset
             d = env.body_pos(targets[1]) - env.body_pos(targets[0])
             causes["stacked"] |= bool(d[2] > STACK_DZ and np.linalg.norm(d[:2]) < STACK_DXY
                                       and not env.held(targets[1]))
