@@ -18,11 +18,10 @@ internal phase, which is stored only so that the tests can check the segmentatio
 Directions (sim.py's frame, camera at -y looking toward +y): +y forward / -y backward (image up / down),
 +x right / -x left (image right / left), +z upper / -z lower.
 
-The dataset file is one .npz of plain arrays (np.load(..., allow_pickle=False)): per step the front and the wrist
-camera's images (uint8 64x64), states [ee xyz, gripper opening], actions, the annotations (segment, gripper state,
-bbox, cot_subtask, cot_bbox, cot_reasoning) and the ground truth they came from (object and container positions,
-object bboxes, the expert's phase); per episode the seed, the instruction and the object names; episode_starts;
-format_version.
+The dataset file is one .npz of plain arrays (np.load(..., allow_pickle=False)): per step images (uint8 64x64),
+states [ee xyz, gripper opening], actions, the annotations (segment, gripper state, bbox, cot_subtask, cot_bbox,
+cot_reasoning) and the ground truth they came from (object and container positions, object bboxes, the expert's
+phase); per episode the seed, the instruction and the object names; episode_starts; format_version.
 
 Seeds: training episodes use seeds 0, 1, 2, ... (`--seed-start`; an episode the expert fails is skipped and the next
 seed is used); evaluation uses seeds from EVAL_SEED_START = 1_000_000 upward. collect() asserts that the ranges never
@@ -42,7 +41,7 @@ import torch
 import sim
 from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
 
-FORMAT_VERSION = 3          # 2: BBox as location words; 3: the wrist camera's images too
+FORMAT_VERSION = 2          # 2: BBox as location words
 EVAL_SEED_START = 1_000_000
 TAKEOVER_SEED_START = 200_000    # recovery episodes (eval.py --takeover): training layouts the demos do not use
 HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
@@ -86,12 +85,11 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
                 return None
         expert.resume()
     rng = np.random.default_rng([seed, 7])
-    rec = {k: [] for k in ("images", "wrist_images", "states", "actions", "phases", "expert_target", "object_pos",
-                           "container_pos", "object_bboxes", "container_bbox")}
+    rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
+                           "object_bboxes", "container_bbox")}
     for _ in range(env.max_steps):
         a = expert.act(obs)
         rec["images"].append(obs["image"])
-        rec["wrist_images"].append(obs["wrist"])
         rec["states"].append(obs["state"])           # [ee x, y, z, gripper opening]: the ee and the gripper
         rec["actions"].append(a)
         rec["phases"].append(expert.phase)           # for the tests only; the annotator never reads it
@@ -284,8 +282,8 @@ def annotate_episode(ep):
 # ----------------------------------------------------------------------------------------------------------------
 # 3. The dataset file: one .npz, plain arrays only (np.load(..., allow_pickle=False))
 # ----------------------------------------------------------------------------------------------------------------
-PER_STEP = ("images", "wrist_images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
-            "object_bboxes", "container_bbox", "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox",
+PER_STEP = ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos", "object_bboxes",
+            "container_bbox", "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox",
             "cot_reasoning")
 PER_EPISODE = ("seeds", "instructions", "target_names", "container_names")
 
@@ -337,7 +335,7 @@ def merge_datasets(ds):
     single suite (one target) are padded to the long suite's two targets with NaN (numbers) or "" (names)."""
     def cat(key):
         arrays = [d[key] for d in ds]
-        if arrays[0].ndim < 2 or key in ("images", "wrist_images"):
+        if arrays[0].ndim < 2 or key == "images":
             return np.concatenate(arrays)
         width = max(a.shape[1] for a in arrays)
         fill = "" if arrays[0].dtype.kind == "U" else np.nan
@@ -425,7 +423,7 @@ class GroundingQuestions:
         self.next_seed += 1
         env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
         sim.mujoco.mj_forward(env.model, env.data)
-        image, wrist, names = env.render(), env.render("wrist"), info["task"].names
+        image, names = env.render(), info["task"].names
         state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
         out = []
         for name in self.rng.permutation(list(names))[:n_questions]:
@@ -435,8 +433,7 @@ class GroundingQuestions:
             n = len(ids)
             out.append({"prefix": prompt_ids(self.tok, question), "tokens": ids, "types": [TEXT] * n,
                         "cot_mask": [True] * n, "act_mask": [False] * n, "role": [2] * n, "image": image,
-                        "image_next": image, "wrist": wrist, "state": state,
-                        "actions": np.zeros((self.horizon, 4), np.float32),
+                        "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
                         # the grounding head's maps: the asked thing in the first, nothing in the container's
                         "boxes": np.stack([box, np.zeros(4)]).astype(np.float32)})
         return out
@@ -495,7 +492,7 @@ class SequenceDataset:
         self.mode, self.tok, self.horizon = mode, tok, horizon
         self.img_next = (mode != "nocot") if img_next is None else bool(img_next)
         self.actions = (mode != "stage3") if actions is None else bool(actions)
-        self.data, self.images, self.wrist = d, d["images"], d["wrist_images"]
+        self.data, self.images = d, d["images"]
         self.bbox, self.container_bbox = d["bbox"], d["container_bbox"]   # what the grounding head must find
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
@@ -546,7 +543,7 @@ class SequenceDataset:
             cot[end_of_cot] = True
         return {"prefix": self.prefix[self.episode[t]], "tokens": ids, "types": types, "cot_mask": cot,
                 "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
-                "wrist": self.wrist[t], "state": self.states[t], "actions": self.chunks[t],
+                "state": self.states[t], "actions": self.chunks[t],
                 "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32)}
 
     def batch(self, idx):
@@ -578,8 +575,8 @@ def collate(samples, pad_id=0):
     return {"tokens": torch.from_numpy(tokens), "types": torch.from_numpy(types), "cot_mask": torch.from_numpy(cot),
             "instr": torch.from_numpy(instr),
             "act_mask": torch.from_numpy(act), "role": torch.from_numpy(role), "image": stack("image"),
-            "image_next": stack("image_next"), "wrist": stack("wrist"), "state": stack("state"),
-            "actions": stack("actions"), "boxes": stack("boxes")}
+            "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions"),
+            "boxes": stack("boxes")}
 
 
 # ----------------------------------------------------------------------------------------------------------------

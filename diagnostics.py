@@ -25,7 +25,6 @@ import data
 import sim
 from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
                    count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
-from stage1_explicit import Args as Stage1Args
 from stage1_explicit import derangement, shuffle_images
 from stage3_flow import dit_condition
 
@@ -85,7 +84,7 @@ def answer(policy, obs, question, max_len=24):
     """Greedy answer of a model to a grounding question ("where is the red cube") about one observation."""
     g = Generator(policy.model, torch.as_tensor(obs["image"][None]),
                   torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
-                  data.prompt_ids(policy.tok, question), wrist=torch.as_tensor(obs["wrist"][None]))
+                  data.prompt_ids(policy.tok, question))
     out = []
     for _ in range(max_len):
         nxt = int(g.logits().argmax())
@@ -163,14 +162,13 @@ def bbox_attention(policy, seeds, suite="single"):
         policy.reset(info["instruction"])
         q = policy.query(obs)
         cot, ids = q["cot"], policy.prompt + q["cot_ids"]     # the ids as generated, not re-encoded from text
-        batch = {"image": torch.as_tensor(obs["image"][None]), "wrist": torch.as_tensor(obs["wrist"][None]),
-                 "instr": torch.tensor([policy.prompt]),
+        batch = {"image": torch.as_tensor(obs["image"][None]), "instr": torch.tensor([policy.prompt]),
                  "state": torch.as_tensor(data.normalize_state(obs["state"], policy.state_stats)[None]),
                  "tokens": torch.tensor([ids]), "types": torch.full((1, len(ids)), TEXT)}
         for blk in model.blocks:
             blk.keep_attn = True
         model(batch)
-        n_pre = model.n_prefix
+        n_pre = model.cfg.n_vis + 1
         queries = [n_pre + p - 1 for p, i in enumerate(ids) if i in loc_ids]   # the positions that predict them
         att = torch.stack([blk.attn[0, :, queries, :model.cfg.n_vis] for blk in model.blocks]) if queries else None
         for blk in model.blocks:
@@ -231,7 +229,7 @@ def collect_latents(ck, dataset_path, n=256, seed=0):
     out = {"img_next": h[types == IMG_NEXT].numpy()}
     if (types == THINK).any():
         out["thinking"] = torch.stack(model.latents, 1).numpy()           # (n, 3, d): subtask, bbox, reasoning
-    n_pre = model.n_prefix
+    n_pre = model.cfg.n_vis + 1
     text = (types[:, n_pre:] == TEXT) & ~batch["cot_mask"]
     out["instruction"] = h[:, n_pre:][text].numpy()
     return out
@@ -273,13 +271,12 @@ def _median_ms(fn, n):
     return float(np.median(times))
 
 
-def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds, wrist=None):
+def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     """What one action chunk at batch 1 is made of: median ms per part over `rounds` rounds (after a warm-up), every
-    part timed once per round so that a busy machine slows all of them alike. wrist: for a cfg.wrist model."""
+    part timed once per round so that a busy machine slows all of them alike."""
     times, n_next = {}, model.cfg.n_img_next
     k = dit.cfg.flow_steps
     instr, taus = torch.tensor([list(prompt)]), torch.arange(k) / k
-    views = image if wrist is None else torch.cat([image, wrist])       # the encoder sees both views in one pass
     noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
 
     def timed(name, fn):
@@ -291,10 +288,9 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds, wrist=N
         for r in range(rounds + 1):
             if r == 1:
                 times.clear()                                  # round 0 was the warm-up
-            timed("vision encoder (FiLM GRU, 4 convs, projector)",
-                  lambda: model.vision(views, instr.expand(len(views), -1)))
+            timed("vision encoder (FiLM GRU, 4 convs, projector)", lambda: model.vision(image, instr))
             g = timed("first pass: vision encoder + image, state and prompt tokens",
-                      lambda: Generator(model, image, state, list(prompt) + [tok.start_think_id], len(prompt), wrist))
+                      lambda: Generator(model, image, state, list(prompt) + [tok.start_think_id], len(prompt)))
             for _ in range(2):
                 timed("one thinking pass (x2)", lambda: g.think(1))
             timed("last thinking pass + <|end_of_thinking|> + 16 img_next", lambda: g.feed(
@@ -306,7 +302,7 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds, wrist=N
             mods = timed(f"DiT adaLN of the {k} tau(s), once per chunk", lambda: dit.timestep(taus))
             for i in range(k):
                 timed(f"DiT velocity, one Euler step (x{k})", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
-            g = Generator(model, image, state, prompt, wrist=wrist)
+            g = Generator(model, image, state, prompt)
             for _ in range(n_cot):
                 timed("explicit: one CoT token pass (argmax + feed)", lambda: g.feed([int(g.logits().argmax())], [TEXT]))
     return {k: float(np.median(v)) for k, v in times.items()}
@@ -321,7 +317,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     tok, fast = data.build_tokenizers(data_path)
-    model = build_model(ModelConfig(vocab_size=tok.vocab_size, wrist=Stage1Args.wrist))   # Stage I's default
+    model = build_model(ModelConfig(vocab_size=tok.vocab_size))
     dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model, flow_steps=flow_steps))
     raw = data.load_dataset(data_path)
     idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
@@ -329,7 +325,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     for name, mode in (("stage1", "stage1"), ("stage2_k3", ("stage2", 3))):
         ds = data.SequenceDataset(raw, tok, fast, mode=mode)
         batch = ds.batch(idx % len(ds))
-        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.n_prefix
+        res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
 
         def step():
             model.zero_grad(set_to_none=True)
@@ -345,16 +341,14 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     model.eval(), dit.eval()
     prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
     image, state = b["image"][:1], b["state"][:1]
-    wrist = b["wrist"][:1] if model.cfg.wrist else None
-    res.update({f"part: {k}": v for k, v in chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, n,
-                                                           wrist).items()})
+    res.update({f"part: {k}": v for k, v in chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, n).items()})
     modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
              "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
     times = {name: [] for name in modes}
     for i in range(n_calls + 1):
         for name, kw in modes.items():
             t0 = time.perf_counter()
-            generate(model, tok, image, state, prompt, wrist=wrist, **kw)
+            generate(model, tok, image, state, prompt, **kw)
             if i:                                              # call 0 is the warm-up
                 times[name].append(1000 * (time.perf_counter() - t0))
     for name, t in times.items():

@@ -92,11 +92,10 @@ class Policy:
     def query(self, obs):
         """One call of model.generate on this observation: its whole output dict."""
         image = torch.as_tensor(obs["image"][None]).to(self.device)
-        wrist = torch.as_tensor(obs["wrist"][None]).to(self.device) if "wrist" in obs else None
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
         return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
-                        noise_scale=self.noise_scale, flow_steps=self.flow_steps, wrist=wrist)
+                        noise_scale=self.noise_scale, flow_steps=self.flow_steps)
 
     def chunk(self, obs):
         """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
@@ -186,8 +185,7 @@ STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above
 
 
 def rollout(policy, env, seed, perturb=None, frames_every=0):
-    """One episode; returns (success, steps, frames, task, marks). frames: every frames_every-th observation, the
-    front image over the wrist image (2H, W, 3). marks: how far the targets got, from the ground
+    """One episode; returns (success, steps, frames, task, marks). marks: how far the targets got, from the ground
     truth: 'reached' (the end effector came within GRASP_TOL of the first target: where the expert's grasp holds
     it), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the failures happen. With two targets
     (`long`) also 'placed' (the first one lay released in the container at some step) and 'reached 2nd' and
@@ -205,9 +203,9 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     rng, frames = np.random.default_rng(seed), []
     for t in range(env.max_steps):
         if perturb is not None:
-            obs = {**obs, "image": perturb(obs["image"], rng), "wrist": perturb(obs["wrist"], rng)}
+            obs = {**obs, "image": perturb(obs["image"], rng)}
         if frames_every and t % frames_every == 0:
-            frames.append(np.concatenate([obs["image"], obs["wrist"]], 0))   # the front view over the wrist's
+            frames.append(obs["image"])
         obs, _, terminated, truncated, info = env.step(policy.act(obs))
         for i, name in enumerate(targets):
             p = env.body_pos(name)
@@ -606,7 +604,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
             f"(green), reasoning (blue), instruction tokens' states (grey). Nearest-centroid accuracy of the role in "
             f"the full space: {100 * role_acc:.1f}%.", "",
             "## Rollouts", "", "![rollouts](rollouts.png)", "",
-            "Rows, top to bottom (every 6th frame; in each, the front camera over the wrist camera):", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
+            "Rows, top to bottom (every 6th frame):", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
     out += ["", "## Wall time of each step of this run", "",
             md_table(["step", "seconds"], [(k, f"{v:.0f}") for k, v in timer.times.items()]), ""]
     return "\n".join(out)

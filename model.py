@@ -314,7 +314,6 @@ class ModelConfig:
     tau_v: float = 0.99      # EMA decay of the target encoder (paper: tau_v)
     film: bool = True        # condition the conv net on the instruction (FiLM); False: late fusion only (ablation)
     d_instr: int = 64        # width of the instruction encoder that makes the FiLM parameters
-    wrist: bool = False      # also read the wrist camera: Nv more image tokens from the same encoder
 
 
 # Columns of the normalised state [x, y, z, opening] that the VLM reads. x and y are left out: the expert heads
@@ -491,30 +490,16 @@ class LaRAVLA(nn.Module):
         ema_update(self.vision_ema, self.vision, self.cfg.tau_v if tau is None else tau)
 
     # -- building the input -------------------------------------------------------------------------------------
-    @property
-    def n_prefix(self):
-        """Tokens before the text: Nv front image tokens, Nv wrist image tokens (cfg.wrist), the state token."""
-        return self.cfg.n_vis * (2 if self.cfg.wrist else 1) + 1
-
     def prefix_types(self, B, device):
-        types = torch.full((B, self.n_prefix), IMG, dtype=torch.long, device=device)
+        types = torch.full((B, self.cfg.n_vis + 1), IMG, dtype=torch.long, device=device)
         types[:, -1] = STATE
         return types
 
-    def prefix(self, image, state, instr=None, wrist=None):
-        """The image tokens and the state token: (B, n_prefix, d) embeddings and their types. The front camera's Nv
-        tokens come first, then (cfg.wrist) the wrist camera's Nv from the same encoder; their positions tell them
-        apart. state: the normalised (B, 4) [x, y, z, opening]; only its VLM_STATE columns enter the VLM."""
-        B = image.shape[0]
-        if self.cfg.wrist:
-            if wrist is None:
-                raise ValueError("this model also reads the wrist camera: pass its image (the batch's 'wrist')")
-            both = self.vision(torch.cat([image, wrist]), None if instr is None else torch.cat([instr, instr]))
-            vis = torch.cat([both[:B], both[B:]], 1)                       # (B, 2 Nv, d): one encoder pass
-        else:
-            vis = self.vision(image, instr)
-        x = torch.cat([vis, self.state_proj(state[:, list(VLM_STATE)])[:, None]], 1)
-        return x, self.prefix_types(B, x.device)
+    def prefix(self, image, state, instr=None):
+        """The Nv image tokens and the state token: (B, Nv + 1, d) embeddings and their types.
+        state: the normalised (B, 4) [x, y, z, opening]; only its VLM_STATE columns enter the VLM."""
+        x = torch.cat([self.vision(image, instr), self.state_proj(state[:, list(VLM_STATE)])[:, None]], 1)
+        return x, self.prefix_types(image.shape[0], x.device)
 
     def positions(self, types):
         """Position ids that skip padding, so a left-padded row still counts 0, 1, 2, ... over its real tokens."""
@@ -542,7 +527,7 @@ class LaRAVLA(nn.Module):
         KV cache of the earlier ones (gradients flow through the cache); without it every pass recomputes the
         whole prefix, as Coconut's reference code does. Both give the same numbers.
         """
-        pre_x, pre_types = self.prefix(batch["image"], batch["state"], batch["instr"], batch.get("wrist"))
+        pre_x, pre_types = self.prefix(batch["image"], batch["state"], batch["instr"])
         self.visual = pre_x[:, :self.cfg.n_vis]   # the visual tokens, kept for the grounding loss
         types = torch.cat([pre_types, batch["types"]], 1)                  # (B, T)
         pos = self.positions(types)
@@ -602,7 +587,7 @@ def vlm_losses(model, batch, use_cache=True):
     CoT part still explicit (L_subtask, L_bbox, L_reasoning: which part the model finds hard, and which uses the
     image; see eval.image_reliance)."""
     h, types = model(batch, use_cache=use_cache)
-    n_pre = model.n_prefix
+    n_pre = model.cfg.n_vis + 1
     h_text = h[:, n_pre:]                                            # (B, L, d)
     out = {
         "L_cot": next_token_loss(model, h_text, batch["tokens"], batch["cot_mask"]),
@@ -789,13 +774,13 @@ def euler_sample(velocity, noise, steps):
 class Generator:
     """Incremental decoding of one policy query with a KV cache: each feed() is one pass over its new positions."""
 
-    def __init__(self, model, image, state, prompt_ids, n_instr=None, wrist=None):
+    def __init__(self, model, image, state, prompt_ids, n_instr=None):
         """The first pass: image tokens, state token and the prompt [BOS] instruction " @ " (and what follows it).
         The first n_instr prompt ids (default all) are the instruction that the FiLM encoder reads, as in training
-        (data.collate's "instr"). wrist: the wrist camera's image, for a model with cfg.wrist."""
+        (data.collate's "instr")."""
         self.model, self.cache, self.hidden = model, None, []
         ids = torch.tensor([list(prompt_ids)], dtype=torch.long, device=image.device)
-        x, pre_types = model.prefix(image, state, ids[:, :n_instr], wrist)
+        x, pre_types = model.prefix(image, state, ids[:, :n_instr])
         self.types = pre_types[:, :0]
         self._run(torch.cat([x, model.tok_emb(ids)], 1), torch.cat([pre_types, torch.full_like(ids, TEXT)], 1))
 
@@ -831,8 +816,7 @@ class Generator:
 
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
-             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
-             wrist=None):
+             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
@@ -840,7 +824,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
-    the DiT's cfg.flow_steps); otherwise from greedy FAST decoding. wrist: the wrist image, for a cfg.wrist model.
+    the DiT's cfg.flow_steps); otherwise from greedy FAST decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
     "cot_ids": the CoT's token ids as generated}.
     """
@@ -853,12 +837,11 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
         nxt_ids, nxt_types = nxt_ids + act_text, nxt_types + [TEXT] * len(act_text)
     cot = []
     if mode == "latent":
-        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id], n_instr=len(prompt_ids),
-                      wrist=wrist)
+        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id], n_instr=len(prompt_ids))
         g.think(n_think - 1)
         g.feed([tok.think_id, tok.end_think_id] + nxt_ids, [THINK, TEXT] + nxt_types, latent_first=True)
     else:
-        g = Generator(model, image, state, prompt_ids, wrist=wrist)
+        g = Generator(model, image, state, prompt_ids)
         stop = {tok.img_next_id} | ({nxt_ids[0]} if nxt_ids else set())
         for _ in range(max_cot if mode == "explicit" else 0):
             nxt = int(g.logits().argmax())

@@ -39,7 +39,6 @@ FINGER_OPEN = 0.036                 # half-gap of the open fingers: object half-
 FINGER_SPEED = FINGER_OPEN / 3      # the fingers close in about 3 steps, so "closing" is visible in the data
 HALF = 0.025                        # objects are 5 cm cubes and 5 cm x 5 cm cylinders: 6+ px wide at 64x64
 FINGER_PAD = 0.01                   # half-width of a finger pad along y (README, "Fourth round", measures 0.015)
-WRIST_FOVY = 70                     # degrees: the wrist view spans about 20 cm of table at the hover height
 RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15), "blue": (0.12, 0.25, 0.9),
        "yellow": (0.95, 0.8, 0.05), "white": (0.92, 0.92, 0.92)}
 OBJECT_COLOURS, SHAPES = ("red", "green", "blue", "yellow"), ("cube", "cylinder")
@@ -108,9 +107,6 @@ def build_xml(image_size=64):
       <joint name="y" type="slide" axis="0 1 0" range="-0.19 0.19"/>
       <joint name="z" type="slide" axis="0 0 1" range="0.02 0.28"/>
       <site name="ee" size="0.004" rgba="1 1 1 0"/>
-      <!-- the wrist camera, an eye-in-hand view as LIBERO's: behind and above the palm, looking forward and down
-           at the fingertips (image right = +x), so it sees the grasp and what lies under and ahead of it -->
-      <camera name="wrist" pos="0 -0.06 0.07" xyaxes="1 0 0 0 0.832 0.555" fovy="{WRIST_FOVY}"/>
       <geom name="palm" type="box" size="0.05 0.014 0.01" pos="0 0 0.04" mass="0.3" rgba="0.25 0.25 0.28 1"/>
       <body name="finger_l" gravcomp="1"><joint name="fl" type="slide" axis="-1 0 0" range="0 {FINGER_OPEN}"/>
         <geom name="finger_l" pos="-0.004 0 0.005" {finger}/></body>
@@ -204,8 +200,7 @@ def sample_task(rng, suite="single", holdout=(), split="train"):
 
 # ---------------------------------------------------------------- the environment
 class PickPlaceEnv(gym.Env):
-    """obs = {"image": uint8 (H, W, 3) from the front camera, "wrist": uint8 (H, W, 3) from the wrist camera,
-    "state": float32 [ee x, y, z, gripper opening (1 = open)]};
+    """obs = {"image": uint8 (H, W, 3), "state": float32 [ee x, y, z, gripper opening (1 = open)]};
     action in [-1, 1]^4 = [dx, dy, dz] * MAX_DELTA metres, gripper (> 0 close, <= 0 open); out-of-range is clipped."""
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / (TIMESTEP * N_SUBSTEPS))}
 
@@ -223,12 +218,10 @@ class PickPlaceEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, image_size, image_size)
         self.cam, self.ee_site = self.model.camera("front").id, self.model.site("ee").id
-        self.wrist_cam = self.model.camera("wrist").id
         self.finger_geoms = {self.model.geom("finger_l").id, self.model.geom("finger_r").id}
         lo, hi = self.model.jnt_range[:3, 0], self.model.jnt_range[:3, 1]     # the hand cannot leave its joints
         self.observation_space = gym.spaces.Dict({
             "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
-            "wrist": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
             "state": gym.spaces.Box(np.append(lo, 0).astype(np.float32), np.append(hi, 1).astype(np.float32))})
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.task = None
@@ -330,18 +323,14 @@ class PickPlaceEnv(gym.Env):
     def _obs(self):
         state = np.append(self.ee_pos(), self.gripper_opening()).astype(np.float32)
         space = self.observation_space["state"]
-        return {"image": self.render(), "wrist": self.render("wrist"),
-                "state": np.clip(state, space.low, space.high)}
+        return {"image": self.render(), "state": np.clip(state, space.low, space.high)}
 
     def _info(self, success):
         return {"instruction": self.task.instruction, "success": success, "task": self.task,
                 "objects": {n: self.body_pos(n) for n in self.task.bodies}}
 
-    def render(self, camera="front"):
-        """The front camera's frame (gymnasium's render), or with camera="wrist" the wrist camera's."""
-        if camera not in ("front", "wrist"):
-            raise ValueError(f"camera {camera!r}: use 'front' or 'wrist'")
-        self.renderer.update_scene(self.data, camera=self.cam if camera == "front" else self.wrist_cam)
+    def render(self):
+        self.renderer.update_scene(self.data, camera=self.cam)
         return self.renderer.render()
 
     def close(self):
@@ -535,8 +524,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--check-expert", action="store_true", help="expert success on 100 single + 50 long episodes")
     parser.add_argument("--bench", action="store_true", help="env steps/s including rendering, on one core")
-    parser.add_argument("--save-image", metavar="PATH",
-                        help="write the first frame of --seed at 256x256 as a PNG (front | wrist)")
+    parser.add_argument("--save-image", metavar="PATH", help="write the first frame of --seed at 256x256 as a PNG")
     parser.add_argument("--seed", type=int, default=0, help="seed for --save-image")
     parser.add_argument("--suite", default="single", choices=list(MAX_STEPS), help="suite for --save-image")
     args = parser.parse_args()
@@ -548,6 +536,5 @@ if __name__ == "__main__":
         bench()
     if args.save_image:
         env = PickPlaceEnv(suite=args.suite, image_size=256, split="all")
-        obs = env.reset(seed=args.seed)[0]
-        save_png(args.save_image, np.concatenate([obs["image"], obs["wrist"]], 1))   # front | wrist
+        save_png(args.save_image, env.reset(seed=args.seed)[0]["image"])
         print(f"wrote {args.save_image}: {env.task.instruction}")

@@ -117,8 +117,6 @@ class Args(TrainArgs):
     """visual tokens per image, a square grid (16 = 4x4, 64 = 8x8)"""
     film: bool = True
     """condition the conv net on the instruction (FiLM); --no-film: late fusion in the transformer only (ablation)"""
-    wrist: bool = False
-    """also read the wrist camera (Nv more image tokens from the same encoder); Stages II and III keep the choice"""
 
 
 QUICK = dict(steps=20, batch_size=8, d_model=64, n_layer=2, log_every=5, qa_batch=4)
@@ -355,9 +353,9 @@ def derangement(n, seed=0):
 
 
 def shuffle_images(batch, seed=0):
-    """The batch with its images (current, future and the wrist camera's) given to other samples."""
+    """The batch with its images (current and future) given to other samples."""
     perm = derangement(batch["image"].shape[0], seed)
-    return {**batch, **{k: batch[k][perm] for k in ("image", "image_next", "wrist") if k in batch}}
+    return {**batch, "image": batch["image"][perm], "image_next": batch["image_next"][perm]}
 
 
 @torch.no_grad()
@@ -420,7 +418,7 @@ def main(argv=None):
         tok, fast = data.build_tokenizers(args.data, horizon=args.horizon)
         model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=args.d_model, n_layer=args.n_layer,
                                     n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
-                                    film=args.film, wrist=args.wrist)).to(device)
+                                    film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start) if args.qa_batch else None

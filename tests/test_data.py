@@ -63,7 +63,6 @@ def test_takeover_records_only_the_experts_way_out():
         obs, *_ = env.step(policy.act(None))
     assert np.allclose(ep["states"][0], obs["state"]) and np.array_equal(ep["images"][0], obs["image"]), \
         "the first recorded step is where the policy left the world"
-    assert np.array_equal(ep["wrist_images"][0], obs["wrist"]), "and its wrist image is that step's"
     assert ep["states"][0, 3] < 0.1 and ep["actions"][0, 3] < 0, "the expert opens the empty closed hand first"
     assert not np.any(np.all(ep["actions"] == policy.act(None), axis=1)), "no policy action is recorded"
     eps = data.collect("single", 3, seed_start=data.TAKEOVER_SEED_START, verbose=False, policy=Fumbler(),
@@ -84,8 +83,6 @@ def test_training_seeds_never_reach_evaluation_seeds(single):
 def test_recorded_arrays_have_the_documented_shapes(single):
     T = single["episode_starts"][-1]
     assert single["images"].shape == (T, 64, 64, 3) and single["images"].dtype == np.uint8
-    assert single["wrist_images"].shape == (T, 64, 64, 3) and single["wrist_images"].dtype == np.uint8
-    assert (single["wrist_images"] != single["images"]).any(), "the wrist camera is another camera"
     assert single["states"].shape == single["actions"].shape == (T, 4)
     assert single["object_pos"].shape == (T, 1, 3) and single["object_bboxes"].shape == (T, 1, 4)
     assert single["instructions"].dtype.kind == "U" and single["cot_reasoning"].dtype.kind == "U"
@@ -325,7 +322,6 @@ def test_frames_state_and_action_chunks(single, toks):
     end = dataset(single, toks, "stage1", future="chunk_end").batch([t, last])
     imgs = single["images"]
     assert (nxt["image"][0].numpy() == imgs[t]).all() and (nxt["image_next"][0].numpy() == imgs[t + 1]).all()
-    assert (nxt["wrist"][0].numpy() == single["wrist_images"][t]).all(), "the wrist image of the same step"
     assert (end["image_next"][0].numpy() == imgs[t + 8]).all()
     assert (nxt["image_next"][1].numpy() == imgs[last]).all() and (end["image_next"][1].numpy() == imgs[last]).all()
     assert np.allclose(nxt["state"][0].numpy(), data.normalize_state(single["states"][t]))

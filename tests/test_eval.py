@@ -126,13 +126,11 @@ def test_action_reliance_tells_which_inputs_the_dit_uses(sim_dataset):
 
 def test_shuffled_images_go_to_other_samples():
     import torch
-    b = {"image": torch.arange(6)[:, None], "image_next": torch.arange(6)[:, None] + 10,
-         "wrist": torch.arange(6)[:, None] + 20, "state": torch.zeros(6)}
+    b = {"image": torch.arange(6)[:, None], "image_next": torch.arange(6)[:, None] + 10, "state": torch.zeros(6)}
     from stage1_explicit import shuffle_images
     s = shuffle_images(b, seed=3)
     assert sorted(s["image"].flatten().tolist()) == list(range(6)) and (s["image"] != b["image"]).all()
-    assert torch.equal(s["image_next"] - 10, s["image"]) and torch.equal(s["wrist"] - 20, s["image"])
-    assert s["state"] is b["state"]
+    assert torch.equal(s["image_next"] - 10, s["image"]) and s["state"] is b["state"]
 
 
 def test_bbox_parsing_and_iou():

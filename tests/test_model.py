@@ -1,5 +1,4 @@
 """The network of model.py as a specification: the LaRA mask, latent thinking, the EMA target, flow matching."""
-import pytest
 import torch
 import torch.nn.functional as F
 
@@ -253,40 +252,6 @@ def test_kv_cached_generation_matches_the_training_forward():
         h_gen, pad = g.condition()
     assert h_gen.shape == h_train.shape and not pad.any()
     assert torch.allclose(h_gen, h_train, atol=1e-5)
-
-
-def test_wrist_view_adds_its_own_image_tokens_to_the_prefix():
-    """cfg.wrist: the wrist camera's Nv tokens follow the front camera's, from the same encoder (no new weights),
-    and both views reach the text; a model without it never reads the wrist image; a wrist model without one raises.
-    Cached generation still matches the training forward."""
-    from model import Generator
-    plain = tiny_model()
-    torch.manual_seed(0)
-    model = LaRAVLA(ModelConfig(vocab_size=40, d_model=32, n_layer=2, n_head=2, n_vis=4, n_img_next=N_NEXT,
-                                max_len=64, wrist=True)).eval()
-    assert sum(p.numel() for p in model.parameters()) == sum(p.numel() for p in plain.parameters())
-    batch = synthetic_batch(B=2, n_think=0)
-    batch["wrist"] = torch.randint(0, 256, (2, 32, 32, 3), generator=torch.Generator().manual_seed(5)).to(torch.uint8)
-    other = {**batch, "wrist": 255 - batch["wrist"]}
-    with torch.no_grad():
-        h0, types = model(batch)
-        h1, _ = model(other)
-        p0, _ = plain(batch)
-        p1, _ = plain(other)
-        assert model.n_prefix == 2 * 4 + 1 and plain.n_prefix == 4 + 1
-        assert (types[:, :8] == IMG).all() and (types[:, 8] == STATE).all()
-        wrist_tokens = model.vision(batch["wrist"], batch["instr"])
-        assert torch.allclose(model.prefix(batch["image"], batch["state"], batch["instr"], batch["wrist"])[0][:, 4:8],
-                              wrist_tokens, atol=1e-6), "the wrist tokens are the shared encoder's"
-        assert not torch.allclose(h0[:, 9:], h1[:, 9:]), "the text does not see the wrist image"
-        assert torch.equal(p0, p1), "a model without cfg.wrist read the wrist image"
-        with pytest.raises(ValueError, match="wrist"):
-            model({k: v for k, v in batch.items() if k != "wrist"})
-        ids = batch["tokens"][:1, :5].tolist()[0]
-        one = {k: v[:1] for k, v in batch.items()}
-        one.update(tokens=torch.tensor([ids]), types=torch.full((1, 5), TEXT), instr=torch.tensor([ids]))
-        g = Generator(model, one["image"], one["state"], ids, wrist=one["wrist"])
-        assert torch.allclose(g.condition()[0], model(one)[0], atol=1e-5)
 
 
 def test_vlm_reads_no_end_effector_xy():

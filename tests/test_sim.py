@@ -141,27 +141,6 @@ def test_target_bbox_matches_its_colour_in_the_image(env):
     assert min(ious) >= 0.6, ious
 
 
-def test_wrist_camera_moves_with_the_hand_and_sees_what_lies_under_it(env):
-    """The wrist view shows the target big when the hand hovers over it, and none of it with the hand 15 cm away;
-    the front view is the same camera either way (the target's pixels barely change)."""
-    _, info = env.reset(seed=2)
-    target = info["task"].targets[0]
-    colour = info["task"].names[target].split()[0]
-    isolate(env, target)
-    seen = {}
-    for where, dx in (("over", 0.0), ("away", 0.15)):
-        p = env.body_pos(target)
-        env.data.qpos[:3] = [p[0] + dx if p[0] < 0 else p[0] - dx, p[1], 0.1]
-        sim.mujoco.mj_forward(env.model, env.data)
-        obs = env._obs()
-        seen[where] = (colour_mask(obs["wrist"], colour).mean(), colour_mask(obs["image"], colour).sum())
-    assert obs["wrist"].shape == obs["image"].shape and obs["wrist"].dtype == np.uint8
-    assert seen["over"][0] > 0.05 and seen["away"][0] == 0, seen
-    assert abs(seen["over"][1] - seen["away"][1]) <= 0.3 * seen["away"][1], seen
-    with pytest.raises(ValueError, match="camera"):
-        env.render("side")
-
-
 def test_every_object_is_at_least_4px_wide(env, long_env):
     for e in (env, long_env):
         for seed in range(10):
