@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 import sim
-from model import ACT, IMG_NEXT, PAD, PRETOKEN, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
+from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
 
 FORMAT_VERSION = 2          # 2: BBox as location words
 EVAL_SEED_START = 1_000_000
@@ -399,33 +399,18 @@ QA_STAGE2_BLOCK = 5         # Stage I: blocks 0.., Stage II: 5.., Stage III: 8..
 QA_STAGE3_BLOCK = 8
 THING_NAMES = [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES] + \
               [f"{c} {k}" for c in sim.CONTAINER_COLOURS for k in sim.KINDS]
-RELATION_QUESTION = "is the {} {} the {}"        # "is the red cube in the blue bowl" (on for a plate)
-RELATION_ANSWERS = {True: "Answer: yes.", False: "Answer: no."}
-
-
-def relation_texts():
-    """Every relation question and answer, for the tokenizer."""
-    objects, containers = THING_NAMES[:len(sim.OBJECT_COLOURS) * len(sim.SHAPES)], THING_NAMES[8:]
-    return [prompt_text(RELATION_QUESTION.format(o, "on" if c.endswith("plate") else "in", c))
-            for o in objects for c in containers] + list(RELATION_ANSWERS.values())
 
 
 class GroundingQuestions:
     """Batches of "where is the {thing} @ BBox: [...]." about every object and container of fresh scenes, the
     distractors included, with the gripper put at a random place first. The expert never heads for what these ask
     about, so nothing but the named thing's pixels can answer them: they break the gripper-follows-target
-    correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice.
+    correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice."""
 
-    relation > 0: that share of the scenes first has one object put into a container, and two of its questions
-    ask "is the {object} in the {container}" (one answer yes, one no): the relation that tells, in `long`, whether
-    the first target is done, which nothing but the image shows."""
-
-    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, relation=0.0):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions."""
-        if relation and not all(w in tok.ids for t in RELATION_ANSWERS.values() for w in PRETOKEN.findall(t)):
-            raise ValueError("this tokenizer has no words for the relation questions: fit it with relation=True")
-        self.tok, self.horizon, self.relation = tok, horizon, relation
+        self.tok, self.horizon = tok, horizon
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
         self.next_seed = QA_SEED_START + QA_BLOCK * block
@@ -436,17 +421,12 @@ class GroundingQuestions:
         assert self.next_seed < EVAL_SEED_START
         _, info = env.reset(seed=self.next_seed)
         self.next_seed += 1
-        task, names = info["task"], info["task"].names
-        relation = self.relation > 0 and self.rng.random() < self.relation     # no draw at 0: the same scenes
-        if relation:
-            placed = self._put_in(env, task)
         env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
         sim.mujoco.mj_forward(env.model, env.data)
-        image = env.render()
+        image, names = env.render(), info["task"].names
         state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
-        out = [self._relation_sample(env, task, pair, yes, image, state)
-               for pair, yes in (self._relation_pairs(task, placed) if relation else [])][:n_questions]
-        for name in self.rng.permutation(list(names))[:n_questions - len(out)]:
+        out = []
+        for name in self.rng.permutation(list(names))[:n_questions]:
             question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(names[name])
             box = env.bbox(name)
             ids = self.tok.encode(bbox_text(box)) + [self.tok.eos_id]
@@ -458,34 +438,6 @@ class GroundingQuestions:
                         "boxes": np.stack([box, np.zeros(4)]).astype(np.float32)})
         return out
 
-    def _put_in(self, env, task):
-        """Put a random object of the scene into a random one of its containers, at rest on its base."""
-        objects = [n for n in task.names if n.startswith("obj")]
-        containers = [n for n in task.names if n.startswith("cont")]
-        obj, cont = objects[self.rng.integers(len(objects))], containers[self.rng.integers(len(containers))]
-        kind, c = task.kind(cont), env.body_pos(cont)
-        dx, dy = self.rng.uniform(-0.5, 0.5, 2) * (sim.INNER[kind] - sim.HALF)
-        env.place(obj, [c[0] + dx, c[1] + dy, c[2] + sim.BASE_TOP[kind] + sim.HALF], self.rng.uniform(-0.3, 0.3))
-        return obj, cont
-
-    def _relation_pairs(self, task, placed):
-        """[(the placed pair, yes), (another object with that container, or that object with the other one, no)]."""
-        obj, cont = placed
-        others = [n for n in task.names if n.startswith("obj") and n != obj]
-        other_cont = next(n for n in task.names if n.startswith("cont") and n != cont)
-        no = (others[self.rng.integers(len(others))], cont) if self.rng.random() < 0.5 else (obj, other_cont)
-        return [(placed, True), (no, False)]
-
-    def _relation_sample(self, env, task, pair, yes, image, state):
-        (obj, cont), names = pair, task.names
-        question = RELATION_QUESTION.format(names[obj], "on" if task.kind(cont) == "plate" else "in", names[cont])
-        ids = self.tok.encode(RELATION_ANSWERS[yes]) + [self.tok.eos_id]
-        n = len(ids)
-        return {"prefix": prompt_ids(self.tok, question), "tokens": ids, "types": [TEXT] * n,
-                "cot_mask": [True] * n, "act_mask": [False] * n, "role": [1] * n, "image": image,
-                "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
-                "boxes": np.stack([env.bbox(obj), env.bbox(cont)]).astype(np.float32)}   # both things it names
-
     def batch(self, n, per_scene=4):
         """n questions, per_scene of them about each scene (a scene costs about 8 ms to set up and render)."""
         samples = []
@@ -494,9 +446,8 @@ class GroundingQuestions:
         return collate(samples, self.tok.pad_id)
 
 
-def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256, relation=False):
-    """(TextTokenizer, FastTokenizer) fitted on a training dataset (a path or load_dataset's dict); relation: with
-    the words of the relation questions (GroundingQuestions(relation > 0))."""
+def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256):
+    """(TextTokenizer, FastTokenizer) fitted on a training dataset (a path or load_dataset's dict)."""
     d = load_dataset(dataset) if isinstance(dataset, str) else dataset
     assert d["seeds"].max() < EVAL_SEED_START, "tokenizers are fitted on training data only"
     chunks = action_chunks(d["actions"], d["episode_starts"], horizon)
@@ -504,7 +455,6 @@ def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256, relati
     texts = [prompt_text(s) for s in d["instructions"]] + [ACTION_TEXT]
     texts += [prompt_text(q.format(n)) for q in QUESTIONS for n in THING_NAMES]   # the grounding questions
     texts += [s for part in part_texts(d) for s in np.unique(part)]
-    texts += relation_texts() if relation else []
     return TextTokenizer(n_action=fast.vocab_size).fit(texts), fast
 
 

@@ -89,9 +89,6 @@ class Args(TrainArgs):
     qa_batch: int = 16
     """grounding questions per step on fresh scenes ("where is the red cube @ BBox: [...]."), about distractors too;
     their L_cot (logged as L_qa) and L_ground join the loss (not in the paper; 0 switches them off)"""
-    qa_relation: float = 0.0
-    """share of the question scenes that also ask "is the {object} in the {container}" (yes / no) about an object put
-    into a container: the relation that tells, in long, whether the first target is done (0: off)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -418,14 +415,13 @@ def main(argv=None):
         model = build_model(ck).to(device)
         start, opt_state = ck["step"], ck["optimizer"]
     else:
-        tok, fast = data.build_tokenizers(args.data, horizon=args.horizon, relation=args.qa_relation > 0)
+        tok, fast = data.build_tokenizers(args.data, horizon=args.horizon)
         model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=args.d_model, n_layer=args.n_layer,
                                     n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps)
-    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, relation=args.qa_relation) \
-        if args.qa_batch else None
+    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)

@@ -43,9 +43,6 @@ class Args(TrainArgs):
     """weight of L_ground, the grounding head's loss on the visual tokens (not in the paper; 0 switches it off)"""
     qa_batch: int = 16
     """grounding questions per step on fresh scenes, as in Stage I (the BBox they answer stays explicit text)"""
-    qa_relation: float = 0.0
-    """share of the question scenes that also ask whether an object lies in a container, as Stage I's --qa-relation
-    (needs a Stage I model trained with it)"""
     anneal_cot: bool = True
     """anneal the weight of L_cot linearly from 1 to 0 over the stage (--no-anneal-cot keeps it at 1)"""
     mix_prob: float = 0.0
@@ -82,8 +79,7 @@ def main(argv=None):
     datasets = {k: build_dataset(args.data, "stage1" if k == 0 else ("stage2", k), tok, fast, dcfg)
                 for k in range(N_SUB + 1)}
     rng = np.random.default_rng(args.seed)
-    questions = data.GroundingQuestions(tok, block=data.QA_STAGE2_BLOCK + rank(), seed=args.seed + done,
-                                        relation=args.qa_relation) \
+    questions = data.GroundingQuestions(tok, block=data.QA_STAGE2_BLOCK + rank(), seed=args.seed + done) \
         if args.qa_batch else None
     total = N_SUB * args.steps_per_substage
     progress = Progress(args.out, total, args.log_every, done * args.steps_per_substage, "stage2 ")

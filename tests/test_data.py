@@ -407,30 +407,3 @@ def test_grounding_questions_ask_about_every_kind_of_thing_with_its_true_box(sin
     assert matched == 4
     assert data.QA_SEED_START <= qa.next_seed - 1 < data.EVAL_SEED_START
     assert len(tok.encode("where is the red cube")) == 5                        # the question words are in the vocab
-
-
-def test_relation_questions_ask_whether_an_object_lies_in_a_container(single):
-    """--qa-relation: a scene gets one object put into a container, then "is the {o} in the {c}" once about that pair
-    (yes: the object's box sits inside the container's) and once about another pair (no: it does not). Off, none
-    is asked (and the location questions are those of the test above); a tokenizer without the words is refused."""
-    tok, _ = data.build_tokenizers(single, relation=True)
-    b = data.GroundingQuestions(tok, seed=0, relation=1.0).batch(16)
-    answers = {True: 0, False: 0}
-    for i in range(16):
-        question = tok.decode(b["instr"][i][b["instr"][i] > 0])
-        answer = tok.decode(b["tokens"][i][b["cot_mask"][i]])
-        if not question.startswith("<bos>is the "):
-            assert "BBox" in answer
-            continue
-        yes = {"Answer: yes.<eos>": True, "Answer: no.<eos>": False}[answer]
-        answers[yes] += 1
-        obj, cont = b["boxes"][i].numpy()
-        centre = (obj[:2] + obj[2:]) / 2
-        assert yes == bool(np.all(centre > cont[:2]) and np.all(centre < cont[2:])), (question, answer)
-        assert (" on the " in question) == question.endswith(" plate @ ")
-    assert answers[True] == answers[False] == 4, answers              # 2 of the 4 questions of each scene
-    off = data.GroundingQuestions(tok, seed=0, relation=0.0).batch(8)
-    assert "Answer" not in tok.decode(off["tokens"].flatten().tolist())
-    with pytest.raises(ValueError, match="relation"):
-        data.GroundingQuestions(data.build_tokenizers(single)[0], relation=0.5)
-
