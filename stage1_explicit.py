@@ -70,6 +70,10 @@ class TrainArgs:
     """continue from out/ckpt.pt at its step (Stage II: after its last finished sub-stage)"""
     quick: bool = False
     """smoke-run preset: a few steps (and, in Stage I and III, a small network)"""
+    first_frac: float = 0.0
+    """share of each batch drawn from the frames of two-target (long) episodes spent on their first target. In long
+    the hand works on the second, last-named object in more frames, and in single the one object is always named
+    last, so without it a model names the last-named object (README, sixth round; 0: off)"""
 
 
 @dataclass
@@ -234,16 +238,27 @@ class Sampler:
     batch_size is the global batch: under torchrun every rank draws the same indices and keeps its own slice of
     batch_size / world_size of them, so N processes together see the samples one process would."""
 
-    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4):
+    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4, first_frac=0.0):
         self.dataset, self.batch_size = dataset, batch_size
         self.rng = np.random.default_rng(seed)
         self.n_early = int(round(early_frac * batch_size))
         self.early = np.flatnonzero(dataset.t_in_episode < early_steps) if self.n_early else None
+        self.n_first = int(round(first_frac * batch_size))
+        if self.n_first:     # frames of two-target episodes spent on the first target (single pads its names with "")
+            d, t = dataset.data, dataset.index
+            names = np.asarray(d["target_names"]).reshape(len(d["seeds"]), -1)[d["episode"][t]]
+            two = (names.shape[1] > 1) & (names[:, -1] != "")
+            self.first = np.flatnonzero(two & (d["segment_target"][t] == 0))
+            if not len(self.first):
+                raise ValueError("first_frac > 0 needs two-target (long) episodes in the data")
 
     def __call__(self):
         idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
         if self.n_early:      # oversample the frames where the gripper has not moved yet: only the image tells
             idx[:self.n_early] = self.early[self.rng.integers(0, len(self.early), self.n_early)]
+        if self.n_first:
+            idx[self.n_early:self.n_early + self.n_first] = self.first[self.rng.integers(0, len(self.first),
+                                                                                        self.n_first)]
         n = self.batch_size // world_size()
         return self.dataset.batch(idx[rank() * n:(rank() + 1) * n])
 
@@ -420,7 +435,7 @@ def main(argv=None):
                                     n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
-    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps)
+    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]

@@ -407,3 +407,28 @@ def test_grounding_questions_ask_about_every_kind_of_thing_with_its_true_box(sin
     assert matched == 4
     assert data.QA_SEED_START <= qa.next_seed - 1 < data.EVAL_SEED_START
     assert len(tok.encode("where is the red cube")) == 5                        # the question words are in the vocab
+
+
+def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(single, long):
+    """Sampler(first_frac): the first rows of every batch are frames of two-target episodes that work on the first
+    target (their Subtask names it, not the second); at 0 the batches are exactly those of before."""
+    from stage1_explicit import Sampler
+    merged = data.merge_datasets([single, long])
+    tok, fast = data.build_tokenizers(merged)
+    ds = data.SequenceDataset(merged, tok, fast, mode="stage1")
+    names = {str(i): tuple(n) for i, n in zip(merged["instructions"], merged["target_names"])}
+    plain, off = Sampler(ds, 16, seed=3), Sampler(ds, 16, seed=3, first_frac=0.0)
+    on = Sampler(ds, 16, seed=3, first_frac=0.25)
+    firsts = 0
+    for _ in range(5):
+        a, b, c = plain(), off(), on()
+        assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
+        for r in range(16):
+            first, second = names[tok.decode(c["instr"][r][c["instr"][r] > 0].tolist())[5:-3]]   # minus <bos>, " @ "
+            subtask = row_text(tok, c, r, "cot_mask").split("BBox")[0]
+            works_on_first = bool(second) and first in subtask and second not in subtask
+            assert works_on_first or r >= 4, subtask
+            firsts += works_on_first
+    assert firsts < 5 * 16, "the other rows are drawn from all frames"
+    with pytest.raises(ValueError, match="two-target"):
+        Sampler(data.SequenceDataset(single, tok, fast, mode="stage1"), 16, 0, first_frac=0.25)
