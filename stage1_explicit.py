@@ -241,24 +241,24 @@ class Sampler:
     def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4, first_frac=0.0):
         self.dataset, self.batch_size = dataset, batch_size
         self.rng = np.random.default_rng(seed)
-        self.n_early = int(round(early_frac * batch_size))
-        self.early = np.flatnonzero(dataset.t_in_episode < early_steps) if self.n_early else None
-        self.n_first = int(round(first_frac * batch_size))
-        if self.n_first:     # frames of two-target episodes spent on the first target (single pads its names with "")
+        self.pools = []      # (rows, frames): the first rows of every batch are drawn from these frames only
+        n_early, n_first = int(round(early_frac * batch_size)), int(round(first_frac * batch_size))
+        if n_early:          # the frames where the gripper has not moved yet: only the image tells
+            self.pools.append((n_early, np.flatnonzero(dataset.t_in_episode < early_steps)))
+        if n_first:          # frames of two-target episodes spent on the first target (single pads its names with "")
             d, t = dataset.data, dataset.index
-            names = np.asarray(d["target_names"]).reshape(len(d["seeds"]), -1)[d["episode"][t]]
-            two = (names.shape[1] > 1) & (names[:, -1] != "")
-            self.first = np.flatnonzero(two & (d["segment_target"][t] == 0))
-            if not len(self.first):
+            names = d["target_names"][d["episode"][t]]
+            first = np.flatnonzero((names.shape[1] > 1) & (names[:, -1] != "") & (d["segment_target"][t] == 0))
+            if not len(first):
                 raise ValueError("first_frac > 0 needs two-target (long) episodes in the data")
+            self.pools.append((n_first, first))
 
     def __call__(self):
         idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
-        if self.n_early:      # oversample the frames where the gripper has not moved yet: only the image tells
-            idx[:self.n_early] = self.early[self.rng.integers(0, len(self.early), self.n_early)]
-        if self.n_first:
-            idx[self.n_early:self.n_early + self.n_first] = self.first[self.rng.integers(0, len(self.first),
-                                                                                        self.n_first)]
+        row = 0
+        for n_rows, frames in self.pools:
+            idx[row:row + n_rows] = frames[self.rng.integers(0, len(frames), n_rows)]
+            row += n_rows
         n = self.batch_size // world_size()
         return self.dataset.batch(idx[rank() * n:(rank() + 1) * n])
 
