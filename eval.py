@@ -275,19 +275,21 @@ def latency(policies, n_calls=50, seed=0, threads=None):
         obs, info = env.reset(seed=data.EVAL_SEED_START + seed + i)
         obs_list.append((obs, info["instruction"]))
     env.close()
-    out = {}
-    for name, pol in policies.items():
+    for pol in policies.values():                     # warm-up, not timed
         pol.reset(obs_list[0][1])
-        pol.chunk(obs_list[0][0])                     # warm-up, not timed
-        times = []
-        for obs, instr in obs_list:
+        pol.chunk(obs_list[0][0])
+    # the modes take turns on each observation, so that a load on the machine that comes and goes slows them alike
+    # (with two training runs beside it, one mode after the other gave ratios of 7.6 and 4.3 in two repeats; taking
+    # turns, 7.3 and 7.7)
+    times = {name: [] for name in policies}
+    for obs, instr in obs_list:
+        for name, pol in policies.items():
             pol.reset(instr)
             t0 = time.perf_counter()
             pol.chunk(obs)
-            times.append(1000 * (time.perf_counter() - t0))
-        out[name] = {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
-                     "n": len(times), "threads": threads or torch.get_num_threads()}
-    return out
+            times[name].append(1000 * (time.perf_counter() - t0))
+    return {name: {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)), "n": len(t),
+                   "threads": threads or torch.get_num_threads()} for name, t in times.items()}
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -111,6 +111,17 @@ def test_latency_times_every_mode_on_the_same_inputs():
     assert len(pols["a"].seen) == 6 and len(set(pols["a"].seen)) >= 5
 
 
+def test_latency_lets_the_modes_take_turns_on_each_observation():
+    """A load that comes and goes must slow every mode alike: the timed calls go a, b, c, a, b, c, ..."""
+    order = []
+    pols = {}
+    for name in "abc":
+        pols[name] = RecordingPolicy()
+        pols[name].chunk = (lambda n: lambda obs: (order.append(n), (np.zeros((8, 4)), ""))[1])(name)
+    ev.latency(pols, n_calls=4)
+    assert order[3:] == list("abc") * 4                                  # after one warm-up call each
+
+
 def test_perturbed_rollouts_see_perturbed_images():
     """The robustness runs hand the policy the perturbed observation, not the clean one."""
     import sim
