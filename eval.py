@@ -178,8 +178,8 @@ def family(task):
 
 GRASP_TOL = sim.HOLD_DIST   # "reached": the end effector within 2.5 cm of the target, where the expert holds it
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
-MARKS = ("reached", "lifted", "success")   # rollout()'s marks, in the order an episode passes them
-LONG_MARKS = MARKS[:2] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[2:]   # the same, with two targets
+MARKS = ("reached", "closed on it", "lifted", "success")   # rollout()'s marks ("closed on it": at the first try)
+LONG_MARKS = MARKS[:3] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[3:]   # the same, with two targets
 LONG_CAUSES = ("2nd first", "stacked", "off table")   # why a `long` episode fails (judged as rollout() says)
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
@@ -187,7 +187,8 @@ STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above
 def rollout(policy, env, seed, perturb=None, frames_every=0):
     """One episode; returns (success, steps, frames, task, marks). marks: how far the targets got, from the ground
     truth: 'reached' (the end effector came within GRASP_TOL of the first target: where the expert's grasp holds
-    it), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the failures happen. With two targets
+    it), 'closed on it' (the first time the policy closed the fingers, the end effector was that near it: the grasp
+    was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the failures happen. With two targets
     (`long`) also 'placed' (the first one lay released in the container at some step) and 'reached 2nd' and
     'lifted 2nd' (the same marks for the second target), in LONG_MARKS order, and then three causes of failure
     (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target rose LIFT_Z before the
@@ -199,6 +200,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     targets = env.task.targets
     rest_z = [env.body_pos(n)[2] for n in targets]
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
+    closed_on = None                 # where the first close command found the hand: near the first target or not
     causes = dict.fromkeys(LONG_CAUSES, False)
     rng, frames = np.random.default_rng(seed), []
     for t in range(env.max_steps):
@@ -206,7 +208,10 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             obs = {**obs, "image": perturb(obs["image"], rng)}
         if frames_every and t % frames_every == 0:
             frames.append(obs["image"])
-        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        action = policy.act(obs)
+        if closed_on is None and action[3] > 0:
+            closed_on = bool(np.linalg.norm(env.ee_pos() - env.body_pos(targets[0])) < GRASP_TOL)
+        obs, _, terminated, truncated, info = env.step(action)
         for i, name in enumerate(targets):
             p = env.body_pos(name)
             reached[i] = reached[i] or bool(np.linalg.norm(env.ee_pos() - p) < GRASP_TOL)
@@ -220,7 +225,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
                                       and not env.held(targets[1]))
         if terminated or truncated:
             break
-    marks = {"reached": reached[0], "lifted": lifted[0]}
+    marks = {"reached": reached[0], "closed on it": bool(closed_on), "lifted": lifted[0]}
     if len(targets) > 1:
         marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}
     marks["success"] = bool(info["success"])
@@ -534,8 +539,9 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
             md_table(["family"] + list(S), [(f, *(f"{S[k]['families'].get(f, (0, 0))[0]}/"
                                                  f"{S[k]['families'].get(f, (0, 0))[1]}" for k in S)) for f in fam]), ""]
     out += [f"Where the episodes fail (first target, from the ground truth): reached = the gripper came within "
-            f"{100 * GRASP_TOL:.1f} cm of its centre, where a grasp holds it; lifted = it rose {100 * LIFT_Z:.0f} cm.", "",
-            md_table(["suite", "reached the target", "lifted it", "success"],
+            f"{100 * GRASP_TOL:.1f} cm of its centre, where a grasp holds it; closed on it = it was that near when the "
+            f"policy first closed the fingers; lifted = it rose {100 * LIFT_Z:.0f} cm.", "",
+            md_table(["suite", "reached the target", "closed on it at the first try", "lifted it", "success"],
                      [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in MARKS))
                       for k, r in S.items()]), ""]
     two = [k for k, r in S.items() if "placed" in r["funnel"]]
@@ -543,7 +549,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
         out += ["With two targets: placed = the first lay released in the container; then the same marks for the "
                 "second.", "",
                 md_table(["suite", "placed the first", "reached the 2nd", "lifted the 2nd", "success"],
-                         [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[2:])) for k in two]),
+                         [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[3:])) for k in two]),
                 "", "Why they fail, episodes in which each happened at some step (`eval.rollout`): the second target "
                 "lifted before the first; the second lying on the first, released; a target pushed or rolled more "
                 "than 5 cm out of the area where objects are laid out.", "",

@@ -167,10 +167,23 @@ def test_funnel_marks_where_an_episode_fails():
     import sim
     env = sim.PickPlaceEnv("single")
     ok, _, _, _, marks = ev.rollout(_ExpertPolicy(env), env, ev.data.EVAL_SEED_START)
-    assert ok and marks == {"reached": True, "lifted": True, "success": True}
+    assert ok and marks == {"reached": True, "closed on it": True, "lifted": True, "success": True}
     ok, _, _, _, marks = ev.rollout(_CloseAtOnce(), env, ev.data.EVAL_SEED_START)
-    assert not ok and marks == {"reached": False, "lifted": False, "success": False}
+    assert not ok and marks == {"reached": False, "closed on it": False, "lifted": False, "success": False}
+    ok, _, _, _, marks = ev.rollout(_CloseFirstThenExpert(env), env, ev.data.EVAL_SEED_START)
+    assert ok and marks == {"reached": True, "closed on it": False, "lifted": True, "success": True}
     env.close()
+
+
+class _CloseFirstThenExpert(_ExpertPolicy):
+    """Closes the fingers once where it starts (a grasp aimed at nothing), then does what the expert does."""
+    def reset(self, instruction):
+        super().reset(instruction)
+        self.t = 0
+
+    def act(self, obs):
+        self.t += 1
+        return np.array([0, 0, 0, 1.0], np.float32) if self.t == 1 else self.expert.act(obs)
 
 
 class _FirstOnly(_ExpertPolicy):
@@ -189,7 +202,7 @@ def test_long_funnel_marks_the_second_target_apart():
     assert ok and tuple(marks) == ev.LONG_MARKS + ev.LONG_CAUSES
     assert all(marks[m] for m in ev.LONG_MARKS) and not any(marks[c] for c in ev.LONG_CAUSES), marks
     ok, _, _, _, marks = ev.rollout(_FirstOnly(env), env, ev.data.EVAL_SEED_START)
-    assert not ok and marks == {"reached": True, "lifted": True, "placed": True, "reached 2nd": False,
+    assert not ok and marks == {"reached": True, "closed on it": True, "lifted": True, "placed": True, "reached 2nd": False,
                                 "lifted 2nd": False, "success": False, **dict.fromkeys(ev.LONG_CAUSES, False)}
     env.close()
 
