@@ -74,9 +74,6 @@ class TrainArgs:
     """share of each batch drawn from the frames of two-target (long) episodes spent on their first target. In long
     the hand works on the second, last-named object in more frames, and in single the one object is always named
     last, so without it a model names the last-named object (README, sixth round; 0: off)"""
-    grasp_frac: float = 0.0
-    """share of each batch drawn from the frames where the hand descends onto its target or closes on it (about a
-    fifth of all frames): the frames that set where the fingers close (README, seventh round; 0: off)"""
 
 
 @dataclass
@@ -241,7 +238,7 @@ class Sampler:
     batch_size is the global batch: under torchrun every rank draws the same indices and keeps its own slice of
     batch_size / world_size of them, so N processes together see the samples one process would."""
 
-    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4, first_frac=0.0, grasp_frac=0.0):
+    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4, first_frac=0.0):
         self.dataset, self.batch_size = dataset, batch_size
         self.rng = np.random.default_rng(seed)
         self.pools = []      # (rows, frames): the first rows of every batch are drawn from these frames only
@@ -255,10 +252,6 @@ class Sampler:
             if not len(first):
                 raise ValueError("first_frac > 0 needs two-target (long) episodes in the data")
             self.pools.append((n_first, first))
-        n_grasp = int(round(grasp_frac * batch_size))
-        if n_grasp:          # the frames that set where the fingers close
-            phases = dataset.data["phases"][dataset.index]
-            self.pools.append((n_grasp, np.flatnonzero(np.isin(phases, ("descend", "close")))))
 
     def __call__(self):
         idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
@@ -442,8 +435,7 @@ def main(argv=None):
                                     n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
-    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac,
-                     args.grasp_frac)
+    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]

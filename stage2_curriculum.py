@@ -85,8 +85,7 @@ def main(argv=None):
     progress = Progress(args.out, total, args.log_every, done * args.steps_per_substage, "stage2 ")
     model.train()
     for k in range(done + 1, N_SUB + 1):
-        samplers = {j: Sampler(datasets[j], args.batch_size, args.seed + 100 * k + j, first_frac=args.first_frac,
-                                 grasp_frac=args.grasp_frac)
+        samplers = {j: Sampler(datasets[j], args.batch_size, args.seed + 100 * k + j, first_frac=args.first_frac)
                     for j in range(k + 1)}
         params = [p for p in model.parameters() if p.requires_grad]
         opt = make_optimizer([(params, args.lr)], args.weight_decay)       # reset per sub-stage, as Coconut

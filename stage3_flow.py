@@ -121,8 +121,7 @@ def main(argv=None):
     mode = stage3_mode(source, dcfg)
     dataset = build_dataset(args.data, mode, tok, fast, dcfg)
     start = ck["step"] if args.resume else 0
-    sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac,
-                     grasp_frac=args.grasp_frac)
+    sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
     if args.freeze_vlm:
         model.requires_grad_(False)
     vlm_params = [p for p in model.parameters() if p.requires_grad]

@@ -432,23 +432,3 @@ def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(
     assert firsts < 5 * 16, "the other rows are drawn from all frames"
     with pytest.raises(ValueError, match="two-target"):
         Sampler(data.SequenceDataset(single, tok, fast, mode="stage1"), 16, 0, first_frac=0.25)
-
-
-def test_grasp_frac_fills_its_share_of_each_batch_with_descend_and_close_frames(single):
-    """Sampler(grasp_frac): the first rows of every batch are frames where the hand descends or closes; the rest are
-    drawn from all frames; at 0 the batches are exactly those of before."""
-    from stage1_explicit import Sampler
-    tok, fast = data.build_tokenizers(single)
-    ds = data.SequenceDataset(single, tok, fast, mode="stage3", actions=False)
-    plain, off = Sampler(ds, 16, seed=3), Sampler(ds, 16, seed=3, grasp_frac=0.0)
-    for _ in range(3):
-        a, b = plain(), off()
-        assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
-    drawn, batch = [], ds.batch
-    ds.batch = lambda idx: (drawn.append(idx), batch(idx))[1]     # record which samples each batch holds
-    on = Sampler(ds, 16, seed=3, grasp_frac=0.25)
-    for _ in range(5):
-        on()
-    phase = single["phases"][ds.index]
-    assert all(set(phase[idx[:4]]) <= {"descend", "close"} for idx in drawn)
-    assert len(set(np.concatenate([phase[idx[4:]] for idx in drawn]))) > 2, "the other rows come from all frames"
