@@ -143,7 +143,7 @@ def field_docs(cls):
 def parse_config(cls, argv=None, quick=None):
     """Build an argparse parser from the dataclass `cls`; `--quick` applies the `quick` preset (explicit flags win)."""
     p = argparse.ArgumentParser(description=sys.modules[cls.__module__].__doc__.split("\n\n")[0])
-    docs = field_docs(cls)
+    docs = {k: v.replace("%", "%%") for k, v in field_docs(cls).items()}   # argparse reads % as a format
     for f in fields(cls):
         flag = "--" + f.name.replace("_", "-")
         if f.type in (bool, "bool"):

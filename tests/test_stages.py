@@ -172,3 +172,13 @@ def test_missing_corrupt_and_wrong_stage_checkpoints_are_refused(sim_dataset, st
         stage2_curriculum.main(["--data", sim_dataset, "--init", str(bad), "--quick"])
     with pytest.raises(ValueError, match="from stage1, expected stage2"):
         stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--quick"])
+
+
+@pytest.mark.parametrize("script", [stage1_explicit, stage2_curriculum, stage3_flow])
+def test_help_explains_every_flag(script, capsys):
+    """--help prints the docstring of every config field (a % in a docstring once made argparse crash on it)."""
+    with pytest.raises(SystemExit) as e:
+        stage1_explicit.parse_config(script.Args, ["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "--steps" in out and "--seed" in out
+    assert "%%" not in out and ("56% at 6000 steps" in out or script is not stage3_flow)
