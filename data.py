@@ -579,6 +579,19 @@ def collate(samples, pad_id=0):
             "boxes": stack("boxes")}
 
 
+def random_shift(image, k, generator=None):
+    """uint8 (B, H, W, 3) -> each image moved by its own random (dy, dx) in [-k, k] pixels, the border repeated (the
+    random-shift augmentation of DrQ; Diffusion Policy and RT-1 crop alike). The action labels stay right: they are
+    motions of the hand, and a shift keeps where the hand is relative to every object in the picture."""
+    if k == 0:
+        return image
+    B, H, W, _ = image.shape
+    x = torch.nn.functional.pad(image.permute(0, 3, 1, 2).float(), (k, k, k, k), mode="replicate")  # (B, 3, H+2k, W+2k)
+    off = torch.randint(0, 2 * k + 1, (B, 2), generator=generator)
+    out = torch.stack([x[b, :, i:i + H, j:j + W] for b, (i, j) in enumerate(off.tolist())])       # (B, 3, H, W)
+    return out.permute(0, 2, 3, 1).to(torch.uint8)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # 5. Reports and the command line
 # ----------------------------------------------------------------------------------------------------------------

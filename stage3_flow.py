@@ -66,6 +66,9 @@ class Args(TrainArgs):
     that the VLM keeps its grounding while it learns to condition the DiT (not in the paper; 0: off)"""
     w_ground: float = 1.0
     """weight of L_ground on the questions' visual tokens (with --qa-batch)"""
+    shift: int = 0
+    """random-shift augmentation: move each current image by up to this many pixels, the border repeated (DrQ; not in
+    the paper). 3: single 127 and 127 of 200 in two runs, against 108-121 in three without it (README, seventh round)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -137,6 +140,7 @@ def main(argv=None):
 
     def loss_fn(step):
         batch = to_device(sample(), device)
+        batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
         cond, pad = dit_condition(model, batch)
         loss = flow_matching_loss(dit, batch["actions"], batch["state"], cond, pad, samples=args.flow_samples)
         terms = {"L_act_con": loss}

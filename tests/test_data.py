@@ -3,6 +3,7 @@ import re
 
 import numpy as np
 import pytest
+import torch
 
 import data
 import sim
@@ -432,3 +433,20 @@ def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(
     assert firsts < 5 * 16, "the other rows are drawn from all frames"
     with pytest.raises(ValueError, match="two-target"):
         Sampler(data.SequenceDataset(single, tok, fast, mode="stage1"), 16, 0, first_frac=0.25)
+
+
+def test_random_shift_moves_each_image_by_at_most_k_pixels_and_keeps_its_content():
+    """Every shifted image is the k-pixel edge-padded original cropped back at some offset in [-k, k]; the offsets
+    differ across the batch; k = 0 returns the images untouched."""
+    g = torch.Generator().manual_seed(0)
+    image = torch.randint(0, 256, (8, 64, 64, 3), dtype=torch.uint8, generator=g)
+    assert data.random_shift(image, 0) is image
+    out = data.random_shift(image, 3, generator=g)
+    assert out.shape == image.shape and out.dtype == torch.uint8
+    padded = np.pad(image.numpy(), ((0, 0), (3, 3), (3, 3), (0, 0)), mode="edge")
+    offsets = []
+    for b in range(8):
+        found = [(i, j) for i in range(7) for j in range(7) if np.array_equal(out[b].numpy(), padded[b, i:i + 64, j:j + 64])]
+        assert found, f"image {b} is not a crop of its padded original"
+        offsets.append(found[0])
+    assert len(set(offsets)) > 1 and any(o != (3, 3) for o in offsets)
