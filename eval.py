@@ -188,13 +188,13 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     """One episode; returns (success, steps, frames, task, marks). marks: how far the targets got, from the ground
     truth: 'reached' (the end effector came within GRASP_TOL of the first target: where the expert's grasp holds
     it), 'closed on it' (the first time the policy closed the fingers, the end effector was that near it: the grasp
-    was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the failures happen. With two targets
-    (`long`) also 'placed' (the first one lay released in the container at some step) and 'reached 2nd' and
-    'lifted 2nd' (the same marks for the second target), in LONG_MARKS order, and then three causes of failure
-    (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target rose LIFT_Z before the
-    first ever had), 'stacked' (the second, in no finger's grip, lay on the first: its centre STACK_DZ higher and
-    within STACK_DXY in x, y) and 'off table' (a target left the area where objects are laid out, sim.TABLE_XY, by
-    more than 5 cm: pushed, or a cylinder knocked over that rolled away)."""
+    was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the
+    failures happen. With two targets (`long`) also 'placed' (the first one lay released in the container at some
+    step) and 'reached 2nd' and 'lifted 2nd' (the same marks for the second target), in LONG_MARKS order, and then
+    three causes of failure (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target
+    rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on the first: its centre
+    STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area where objects are laid
+    out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away)."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
     targets = env.task.targets
@@ -284,8 +284,7 @@ def latency(policies, n_calls=50, seed=0, threads=None):
         pol.reset(obs_list[0][1])
         pol.chunk(obs_list[0][0])
     # the modes take turns on each observation, so that a load on the machine that comes and goes slows them alike
-    # (with two training runs beside it, one mode after the other gave ratios of 7.6 and 4.3 in two repeats; taking
-    # turns, 7.3 and 7.7)
+    # (timed one mode after the other, a busy spell slowed one mode and not the others: README, seventh round)
     times = {name: [] for name in policies}
     for obs, instr in obs_list:
         for name, pol in policies.items():

@@ -446,7 +446,8 @@ def test_random_shift_moves_each_image_by_at_most_k_pixels_and_keeps_its_content
     padded = np.pad(image.numpy(), ((0, 0), (3, 3), (3, 3), (0, 0)), mode="edge")
     offsets = []
     for b in range(8):
-        found = [(i, j) for i in range(7) for j in range(7) if np.array_equal(out[b].numpy(), padded[b, i:i + 64, j:j + 64])]
+        found = [(i, j) for i in range(7) for j in range(7)
+                 if np.array_equal(out[b].numpy(), padded[b, i:i + 64, j:j + 64])]
         assert found, f"image {b} is not a crop of its padded original"
         offsets.append(found[0])
     assert len(set(offsets)) > 1 and any(o != (3, 3) for o in offsets)

@@ -202,8 +202,9 @@ def test_long_funnel_marks_the_second_target_apart():
     assert ok and tuple(marks) == ev.LONG_MARKS + ev.LONG_CAUSES
     assert all(marks[m] for m in ev.LONG_MARKS) and not any(marks[c] for c in ev.LONG_CAUSES), marks
     ok, _, _, _, marks = ev.rollout(_FirstOnly(env), env, ev.data.EVAL_SEED_START)
-    assert not ok and marks == {"reached": True, "closed on it": True, "lifted": True, "placed": True, "reached 2nd": False,
-                                "lifted 2nd": False, "success": False, **dict.fromkeys(ev.LONG_CAUSES, False)}
+    assert not ok and marks == {"reached": True, "closed on it": True, "lifted": True, "placed": True,
+                                "reached 2nd": False, "lifted 2nd": False, "success": False,
+                                **dict.fromkeys(ev.LONG_CAUSES, False)}
     env.close()
 
 
