@@ -68,8 +68,8 @@ class Args(TrainArgs):
     """weight of L_ground on the questions' visual tokens (with --qa-batch)"""
     shift: int = 0
     """random-shift augmentation: move each current image by up to this many pixels, the border repeated (DrQ; not in
-    the paper). 3: single 127-141 of 200 in three runs, against 108-121 in three without it; long no better (README,
-    seventh round)"""
+    the paper). 3: single 123-141 of 200 in four runs (mean 129.5), against 108-130 in four without it (mean 118);
+    long no better (README, seventh round)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
