@@ -26,7 +26,7 @@ import sim
 from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
                    count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
 from stage1_explicit import derangement, shuffle_images
-from stage3_flow import dit_condition
+from stage3_flow import dit_condition, dit_state
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -54,9 +54,10 @@ def action_reliance(ck, dataset, n=256, seed=0):
     def loss(batch, state):
         torch.manual_seed(seed)
         cond, pad = dit_condition(model, batch)
-        return flow_matching_loss(dit, batch["actions"], state, cond, pad).item()
-    return {"own": loss(b, b["state"]), "shuffled images": loss(shuffle_images(b, seed), b["state"]),
-            "shuffled DiT state": loss(b, b["state"][perm])}
+        return flow_matching_loss(dit, batch["actions"], state, cond, pad, fine=dit.fine_input(model)).item()
+    state = dit_state(b, dit)
+    return {"own": loss(b, state), "shuffled images": loss(shuffle_images(b, seed), state),
+            "shuffled DiT state": loss(b, state[perm])}
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ from diagnostics import (action_reliance, attention_png, bbox_at_start, bbox_att
                          effective_rank, frame_strip, latent_figure, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
+from stage3_flow import reads_boxes
 
 HOLDOUT = sim.HOLDOUT
 EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
@@ -85,6 +86,8 @@ class Policy:
             raise ValueError(f"flow_steps {flow_steps}: use at least 1 (None: the checkpoint's own)")
         self.flow_steps = flow_steps
         self.queue, self.prompt = [], None
+        # a diagnostic DiT (stage3_flow.py --oracle-boxes) reads the true boxes, which rollout() puts in obs["boxes"]
+        self.oracle = self.dit is not None and reads_boxes(self.dit)
 
     def reset(self, instruction):
         self.prompt, self.queue = data.prompt_ids(self.tok, instruction), []
@@ -93,6 +96,11 @@ class Policy:
         """One call of model.generate on this observation: its whole output dict."""
         image = torch.as_tensor(obs["image"][None]).to(self.device)
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
+        if self.oracle:
+            if "boxes" not in obs:
+                raise ValueError("this checkpoint's DiT reads the true boxes (stage3_flow.py --oracle-boxes, a "
+                                 "diagnostic): evaluate it with eval.rollout, which puts them in obs['boxes']")
+            state = torch.cat([state, torch.as_tensor(obs["boxes"], dtype=torch.float32).reshape(1, 8)], 1)
         return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
                         noise_scale=self.noise_scale, flow_steps=self.flow_steps)
@@ -184,6 +192,14 @@ LONG_CAUSES = ("2nd first", "stacked", "off table")   # why a `long` episode fai
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
 
+def oracle_boxes(env):
+    """The true (2, 4) boxes of the current target (the first one not yet in the container) and the container, for
+    a policy whose DiT reads them (stage3_flow.py --oracle-boxes, a diagnostic)."""
+    task = env.task
+    current = next((n for n in task.targets if not env.in_container(n) or env.held(n)), task.targets[-1])
+    return np.array([env.bbox(current), env.bbox(task.container)], np.float32)
+
+
 def rollout(policy, env, seed, perturb=None, frames_every=0):
     """One episode; returns (success, steps, frames, task, marks). marks: how far the targets got, from the ground
     truth: 'reached' (the end effector came within GRASP_TOL of the first target: where the expert's grasp holds
@@ -194,7 +210,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     three causes of failure (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target
     rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on the first: its centre
     STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area where objects are laid
-    out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away)."""
+    out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away). A policy with
+    `oracle` set (a diagnostic DiT) gets the true boxes in obs["boxes"] (oracle_boxes)."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
     targets = env.task.targets
@@ -208,6 +225,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             obs = {**obs, "image": perturb(obs["image"], rng)}
         if frames_every and t % frames_every == 0:
             frames.append(obs["image"])
+        if getattr(policy, "oracle", False):
+            obs = {**obs, "boxes": oracle_boxes(env)}
         action = policy.act(obs)
         if closed_on is None and action[3] > 0:
             closed_on = bool(np.linalg.norm(env.ee_pos() - env.body_pos(targets[0])) < GRASP_TOL)

@@ -19,6 +19,8 @@ at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone
 import os
 from dataclasses import asdict, dataclass
 
+import torch
+
 import data
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
@@ -70,6 +72,13 @@ class Args(TrainArgs):
     """random-shift augmentation: move each current image by up to this many pixels, the border repeated (DrQ; not in
     the paper). 3: single 123-141 of 200 in four runs (mean 129.5), against 108-130 in four without it (mean 118);
     long no better (README, seventh round)"""
+    fine_grid: int = 0
+    """8: the DiT also cross-attends to the vision encoder's 8x8 feature map (64 more keys, each over 8 x 8 pixels,
+    against the VLM's 16 image tokens of 16 x 16), for a finer aim at the grasp (not in the paper; 0: off)"""
+    oracle_boxes: bool = False
+    """a diagnostic, not a policy: the DiT also reads the true boxes of the current target and the container (8 more
+    state numbers; eval.rollout hands them over from the sim). It measures what perfect perception would give the
+    same VLM and DiT (README, eighth round)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -92,6 +101,22 @@ def dit_state_cols(name):
 
 
 DIT_STATE = {"z_opening": (2, 3), "full": (0, 1, 2, 3)}
+
+
+ORACLE_COLS = tuple(range(4, 12))   # state columns 4-11 of an --oracle-boxes DiT: [target box, container box]
+
+
+def reads_boxes(dit):
+    """Whether a DiT was trained with --oracle-boxes (its state columns go past the robot's 4)."""
+    return max(dit.cfg.state_cols) >= 4
+
+
+def dit_state(batch, dit):
+    """The state the DiT reads: the normalised robot state (B, 4), and for an --oracle-boxes DiT the true boxes
+    (B, 2, 4) flattened after it. The VLM reads only its VLM_STATE columns of it either way."""
+    if not reads_boxes(dit):
+        return batch["state"]
+    return torch.cat([batch["state"], batch["boxes"].flatten(1)], 1)
 
 
 def dit_condition(model, batch):
@@ -118,7 +143,8 @@ def main(argv=None):
     dit_cfg = DiTConfig(**ck["dit_config"]) if warm else DiTConfig(
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
-        state_cols=dit_state_cols(args.dit_state))
+        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
+        fine_grid=args.fine_grid)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
         dit.load_state_dict(ck["dit"])
@@ -143,7 +169,8 @@ def main(argv=None):
         batch = to_device(sample(), device)
         batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
         cond, pad = dit_condition(model, batch)
-        loss = flow_matching_loss(dit, batch["actions"], batch["state"], cond, pad, samples=args.flow_samples)
+        loss = flow_matching_loss(dit, batch["actions"], dit_state(batch, dit), cond, pad, samples=args.flow_samples,
+                                  fine=dit.fine_input(model))
         terms = {"L_act_con": loss}
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
