@@ -54,7 +54,7 @@ def action_reliance(ck, dataset, n=256, seed=0):
     def loss(batch, state):
         torch.manual_seed(seed)
         cond, pad = dit_condition(model, batch)
-        return flow_matching_loss(dit, batch["actions"], state, cond, pad, fine=dit.fine_input(model)).item()
+        return flow_matching_loss(dit, batch["actions"], state, cond, pad).item()
     state = dit_state(b, dit)
     return {"own": loss(b, state), "shuffled images": loss(shuffle_images(b, seed), state),
             "shuffled DiT state": loss(b, state[perm])}

@@ -323,7 +323,6 @@ VLM_STATE = (2, 3)
 
 
 GROUND_GRID = 8   # the grounding head's map of the image: 8 x 8 cells of 8 x 8 pixels
-FINE_GRID = 8     # the encoder's 8 x 8 feature map, which a DiT with fine_grid also reads (VisionEncoder.fine)
 
 
 def cell_coverage(boxes, g):
@@ -404,8 +403,6 @@ class VisionEncoder(nn.Module):
             if gb is not None:
                 x = x * (1 + gb[0]) + gb[1]                         # FiLM: gamma, beta from the instruction
             x = F.gelu(x)                                          # (B, c, H/2^i, W/2^i)
-            if x.shape[-1] == FINE_GRID:
-                self.fine = x.flatten(2).transpose(1, 2)           # (B, 64, c): the 8x8 map, for a DiT that reads it
         if x.shape[-1] != self.grid:                               # other image sizes: pool to the grid
             x = F.adaptive_avg_pool2d(x, self.grid)
         return self.proj(x.flatten(2).transpose(1, 2))             # (B, Nv, d)
@@ -630,7 +627,6 @@ class DiTConfig:
     n_future: int = 4            # learned "future tokens" as in GR00T N1.5
     flow_steps: int = 4          # Euler steps at inference, as the official code
     tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
-    fine_grid: int = 0           # 0: the VLM states only (paper); FINE_GRID: also the vision encoder's 8x8 map
 
 
 def timestep_embedding(tau, dim):
@@ -695,11 +691,6 @@ class ActionExpert(nn.Module):
         self.pos = nn.Parameter(torch.randn(1 + cfg.n_future + cfg.horizon, d) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.cond_proj = nn.Linear(cfg.d_cond, d)
-        if cfg.fine_grid not in (0, FINE_GRID):
-            raise ValueError(f"fine_grid {cfg.fine_grid}: use 0 or {FINE_GRID}")
-        if cfg.fine_grid:   # the encoder's map as more keys of the cross-attention, with a projection and positions
-            self.fine_proj = nn.Sequential(nn.Linear(cfg.d_cond, d), nn.LayerNorm(d))
-            self.fine_pos = nn.Parameter(torch.randn(cfg.fine_grid ** 2, d) * 0.02)
         self.blocks = nn.ModuleList([DiTBlock(d, cfg.n_head, cross=(i % 2 == 0)) for i in range(cfg.n_layer)])
         self.ln_out = nn.LayerNorm(d, elementwise_affine=False)
         self.out = nn.Linear(d, cfg.action_dim)
@@ -707,21 +698,13 @@ class ActionExpert(nn.Module):
         one = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 0.0]).repeat_interleave(d)
         self.register_buffer("ada_one", one, persistent=False)
 
-    def context(self, state, cond, cond_pad, fine=None):
+    def context(self, state, cond, cond_pad):
         """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
-        of the projected VLM states (and, with fine_grid, of the encoder's map `fine`, (B, 64, d_cond)), and the mask
-        (B, 1, 1, T) of their non-padding positions (None if no padding)."""
+        of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding)."""
         B, n_pre = state.shape[0], 1 + self.cfg.n_future
         state = state[:, list(self.cfg.state_cols)]                           # (B, S): all 4 by default
         pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
         cond = self.cond_proj(cond)                                           # (B, T, d)
-        if self.cfg.fine_grid:
-            if fine is None or fine.shape[1:] != (self.cfg.fine_grid ** 2, self.cfg.d_cond):
-                raise ValueError(f"this DiT reads the encoder's {self.cfg.fine_grid}x{self.cfg.fine_grid} map: pass "
-                                 f"fine (B, {self.cfg.fine_grid ** 2}, {self.cfg.d_cond}), got "
-                                 f"{None if fine is None else tuple(fine.shape)}")
-            cond = torch.cat([cond, self.fine_proj(fine) + self.fine_pos], 1)            # (B, T + 64, d)
-            cond_pad = torch.cat([cond_pad, cond_pad.new_zeros(B, fine.shape[1])], 1)
         kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
         # padding of the VLM sequence is masked (the official code attends to it); without padding (one observation at
         # inference) attention needs no mask at all, which is the faster kernel
@@ -740,20 +723,15 @@ class ActionExpert(nn.Module):
             x = blk(x, mod, kv, mask)
         return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
 
-    def forward(self, a_tau, tau, state, cond, cond_pad, fine=None):
-        """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding; fine: the
-        encoder's map (B, 64, d_cond) for a DiT with fine_grid, else None."""
-        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, fine))
+    def forward(self, a_tau, tau, state, cond, cond_pad):
+        """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
+        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad))
 
-    def fine_input(self, model):
-        """What this DiT reads of the VLM's vision encoder besides the hidden states: its last 8x8 map, or None."""
-        return model.vision.fine if self.cfg.fine_grid else None
-
-    def sample(self, noise, state, cond, cond_pad, steps=None, fine=None):
+    def sample(self, noise, state, cond, cond_pad, steps=None):
         """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
         that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus."""
         steps = steps or self.cfg.flow_steps
-        ctx = self.context(state, cond, cond_pad, fine)
+        ctx = self.context(state, cond, cond_pad)
         a, dt = noise, 1.0 / steps
         taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
         mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
@@ -770,16 +748,15 @@ def sample_tau(n, dist, device=None):
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 
 
-def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, fine=None):
+def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1):
     """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III).
-    samples > 1 draws that many (eps, tau) per sample on the same condition h (and encoder map `fine`)."""
+    samples > 1 draws that many (eps, tau) per sample on the same condition h."""
     if samples > 1:
         actions, state, cond, cond_pad = (x.repeat_interleave(samples, 0) for x in (actions, state, cond, cond_pad))
-        fine = None if fine is None else fine.repeat_interleave(samples, 0)
     eps = torch.randn_like(actions)
     tau = sample_tau(actions.shape[0], dit.cfg.tau_dist, actions.device)
     a_tau = (1 - tau[:, None, None]) * eps + tau[:, None, None] * actions
-    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad, fine=fine), actions - eps)
+    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad), actions - eps)
 
 
 def euler_sample(velocity, noise, steps):
@@ -878,7 +855,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
-        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, fine=dit.fine_input(model))[0]
+        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

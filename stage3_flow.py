@@ -72,9 +72,6 @@ class Args(TrainArgs):
     """random-shift augmentation: move each current image by up to this many pixels, the border repeated (DrQ; not in
     the paper). 3: single 123-141 of 200 in four runs (mean 129.5), against 108-130 in four without it (mean 118);
     long no better (README, seventh round)"""
-    fine_grid: int = 0
-    """8: the DiT also cross-attends to the vision encoder's 8x8 feature map (64 more keys, each over 8 x 8 pixels,
-    against the VLM's 16 image tokens of 16 x 16), for a finer aim at the grasp (not in the paper; 0: off)"""
     oracle_boxes: bool = False
     """a diagnostic, not a policy: the DiT also reads the true boxes of the current target and the container (8 more
     state numbers; eval.rollout hands them over from the sim). It measures what perfect perception would give the
@@ -143,8 +140,7 @@ def main(argv=None):
     dit_cfg = DiTConfig(**ck["dit_config"]) if warm else DiTConfig(
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
-        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
-        fine_grid=args.fine_grid)
+        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()))
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
         dit.load_state_dict(ck["dit"])
@@ -169,8 +165,7 @@ def main(argv=None):
         batch = to_device(sample(), device)
         batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
         cond, pad = dit_condition(model, batch)
-        loss = flow_matching_loss(dit, batch["actions"], dit_state(batch, dit), cond, pad, samples=args.flow_samples,
-                                  fine=dit.fine_input(model))
+        loss = flow_matching_loss(dit, batch["actions"], dit_state(batch, dit), cond, pad, samples=args.flow_samples)
         terms = {"L_act_con": loss}
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}

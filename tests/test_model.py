@@ -1,5 +1,4 @@
 """The network of model.py as a specification: the LaRA mask, latent thinking, the EMA target, flow matching."""
-import pytest
 import torch
 import torch.nn.functional as F
 
@@ -196,7 +195,7 @@ def test_flow_samples_pair_each_condition_with_its_own_actions():
     class Recorder(torch.nn.Module):
         cfg = DiTConfig(d_cond=4, horizon=2, action_dim=2)
 
-        def forward(self, a_tau, tau, state, cond, pad, fine=None):
+        def forward(self, a_tau, tau, state, cond, pad):
             seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad)
             return torch.zeros_like(a_tau)
     B, k = 3, 4
@@ -233,38 +232,6 @@ def test_dit_sampler_with_per_chunk_caches_matches_plain_euler_steps():
         zero = torch.zeros_like(noise)      # eval's default: one step from zero noise is the velocity at tau = 0,
         assert torch.allclose(dit.sample(zero, state, cond, pad, 1),      # the DiT's estimate of E[a - eps] = E[a]
                               dit(zero, torch.zeros(3), state, cond, pad), atol=1e-6)
-
-
-def test_a_dit_with_fine_grid_reads_the_encoders_8x8_map():
-    """stage3_flow.py --fine-grid 8: the DiT also cross-attends to VisionEncoder.fine, the encoder's 8x8 map. Its
-    velocity must depend on that map, its gradient must reach the encoder through the map alone, the per-chunk
-    sampler must match plain Euler steps with it, a missing map is refused, and a DiT without the option has none of
-    its weights (the paper's inputs; older checkpoints load)."""
-    model = tiny_model()
-    image = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
-    model.vision(image, torch.tensor([[3, 4, 5], [6, 7, 8]]))
-    fine = model.vision.fine
-    assert fine.shape == (2, 64, 32)                              # 8 x 8 cells, the encoder's width
-    torch.manual_seed(0)
-    dit = ActionExpert(DiTConfig(d_cond=32, d_model=32, n_layer=2, n_head=2, action_dim=2, horizon=4,
-                                 state_cols=(0, 1), n_future=2, fine_grid=8))
-    cond, state, a, tau = torch.randn(2, 6, 32), torch.randn(2, 2), torch.randn(2, 4, 2), torch.rand(2)
-    pad = torch.zeros(2, 6, dtype=torch.bool)
-    v = dit(a, tau, state, cond, pad, fine=fine)
-    assert not torch.allclose(v, dit(a, tau, state, cond, pad, fine=fine.flip(0)), atol=1e-4)   # the other map
-    v.pow(2).sum().backward()                                      # cond is not the model's: only the map links them
-    assert model.vision.convs[0].weight.grad.abs().sum() > 0
-    with torch.no_grad():
-        noise = torch.randn(2, 4, 2)
-        for steps in (1, 3):
-            plain = euler_sample(lambda x, t: dit(x, t, state, cond, pad, fine=fine), noise, steps)
-            assert torch.allclose(dit.sample(noise, state, cond, pad, steps, fine=fine), plain, atol=1e-6)
-    with pytest.raises(ValueError, match="8x8 map"):
-        dit(a, tau, state, cond, pad)
-    paper = ActionExpert(DiTConfig(d_cond=32, d_model=32, n_layer=2, n_head=2, action_dim=2, horizon=4))
-    assert not any("fine" in k for k in paper.state_dict()) and any("fine" in k for k in dit.state_dict())
-    with pytest.raises(ValueError, match="fine_grid 4"):
-        ActionExpert(DiTConfig(fine_grid=4))
 
 
 def test_kv_cached_generation_matches_the_training_forward():

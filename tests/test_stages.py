@@ -116,27 +116,6 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     assert load_checkpoint(again, "stage3")["source_stage"] == "stage2"
 
 
-def test_stage3_fine_grid_trains_and_acts_through_the_encoders_map(sim_dataset, stage2_run, tmp_path):
-    """--fine-grid 8 end to end: Stage III trains a DiT that reads the encoder's 8x8 map (the checkpoint says so and
-    holds its map weights), and the policy built from it acts in the sim (model.generate hands the map over)."""
-    import eval as E
-    import sim
-    out = str(tmp_path / "fine")
-    stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
-                      "--steps", "3", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
-                      "--fine-grid", "8"])
-    ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
-    assert ck["dit_config"]["fine_grid"] == 8
-    assert ck["dit"]["fine_pos"].shape == (64, 32) and ck["dit"]["fine_proj.0.weight"].shape[0] == 32
-    policy = E.Policy(ck)
-    env = sim.PickPlaceEnv(suite="single")
-    obs, info = env.reset(seed=0)
-    policy.reset(info["instruction"])
-    a = policy.act(obs)
-    env.close()
-    assert a.shape == (4,) and np.all(np.isfinite(a))
-
-
 def test_stage3_oracle_boxes_is_a_diagnostic_that_reads_the_true_boxes(sim_dataset, stage2_run, tmp_path):
     """--oracle-boxes: the DiT reads the true boxes of the current target and the container as 8 more state numbers.
     The policy refuses to act without them, eval.rollout hands them over, and the chunk depends on them."""
