@@ -193,8 +193,8 @@ STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above
 
 
 def oracle_boxes(env):
-    """The true (2, 4) boxes of the current target (the first one not yet in the container) and the container, for
-    a policy whose DiT reads them (stage3_flow.py --oracle-boxes, a diagnostic)."""
+    """The true (2, 4) boxes of the current target (the first one not yet released in the container) and of the
+    container, for a policy whose DiT reads them (stage3_flow.py --oracle-boxes, a diagnostic)."""
     task = env.task
     current = next((n for n in task.targets if not env.in_container(n) or env.held(n)), task.targets[-1])
     return np.array([env.bbox(current), env.bbox(task.container)], np.float32)
