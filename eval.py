@@ -31,7 +31,7 @@ from diagnostics import (action_reliance, attention_png, bbox_at_start, bbox_att
                          effective_rank, frame_strip, latent_figure, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
-from stage3_flow import reads_boxes
+from stage3_flow import dit_state, reads_boxes
 
 HOLDOUT = sim.HOLDOUT
 EXEC_HORIZON = 4         # actions executed from each predicted chunk of 8 before the policy is queried again
@@ -100,7 +100,8 @@ class Policy:
             if "boxes" not in obs:
                 raise ValueError("this checkpoint's DiT reads the true boxes (stage3_flow.py --oracle-boxes, a "
                                  "diagnostic): evaluate it with eval.rollout, which puts them in obs['boxes']")
-            state = torch.cat([state, torch.as_tensor(obs["boxes"], dtype=torch.float32).reshape(1, 8)], 1)
+            state = dit_state({"state": state, "boxes": torch.as_tensor(obs["boxes"], dtype=torch.float32)[None]},
+                              self.dit)
         return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
                         noise_scale=self.noise_scale, flow_steps=self.flow_steps)
