@@ -405,12 +405,16 @@ class GroundingQuestions:
     """Batches of "where is the {thing} @ BBox: [...]." about every object and container of fresh scenes, the
     distractors included, with the gripper put at a random place first. The expert never heads for what these ask
     about, so nothing but the named thing's pixels can answer them: they break the gripper-follows-target
-    correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice."""
+    correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice.
+    With task=True the first sample of each scene is its task instead: "{instruction} @ Subtask: reach toward the
+    {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
+    itself, not only a question, is grounded where the gripper tells nothing."""
 
-    def __init__(self, tok, block=0, seed=0, horizon=HORIZON):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
-        so that no two users of the questions see the same scenes; seed: the choice of questions."""
-        self.tok, self.horizon = tok, horizon
+        so that no two users of the questions see the same scenes; seed: the choice of questions.
+        task: the first sample of every scene is the scene's own task (task_sample), the rest are questions."""
+        self.tok, self.horizon, self.task = tok, horizon, task
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
         self.next_seed = QA_SEED_START + QA_BLOCK * block
@@ -423,19 +427,31 @@ class GroundingQuestions:
         self.next_seed += 1
         env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
         sim.mujoco.mj_forward(env.model, env.data)
-        image, names = env.render(), info["task"].names
+        image, task = env.render(), info["task"]
         state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
+
+        def sample(prefix, parts, boxes):   # parts: [(ids, role)], all of them CoT text
+            ids = [i for p, _ in parts for i in p]
+            return {"prefix": prefix, "tokens": ids, "types": [TEXT] * len(ids), "cot_mask": [True] * len(ids),
+                    "act_mask": [False] * len(ids), "role": [r for p, r in parts for _ in p], "image": image,
+                    "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
+                    "boxes": np.stack(boxes).astype(np.float32)}
+
         out = []
-        for name in self.rng.permutation(list(names))[:n_questions]:
-            question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(names[name])
+        if self.task and n_questions > 0:
+            # the task itself, as a demonstration's first frame would write it, but with the gripper anywhere: the
+            # Subtask and BBox of the first target (the Reasoning is about a motion there is none of)
+            obj, cont = task.targets[0], task.container
+            subtask = f"Subtask: {subtask_text('reach', task.names[obj], task.names[cont])}."
+            out.append(sample(prompt_ids(self.tok, task.instruction),
+                              [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
+                              [env.bbox(obj), env.bbox(cont)]))
+        for name in self.rng.permutation(list(task.names))[:n_questions - len(out)]:
+            question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(task.names[name])
             box = env.bbox(name)
-            ids = self.tok.encode(bbox_text(box)) + [self.tok.eos_id]
-            n = len(ids)
-            out.append({"prefix": prompt_ids(self.tok, question), "tokens": ids, "types": [TEXT] * n,
-                        "cot_mask": [True] * n, "act_mask": [False] * n, "role": [2] * n, "image": image,
-                        "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
-                        # the grounding head's maps: the asked thing in the first, nothing in the container's
-                        "boxes": np.stack([box, np.zeros(4)]).astype(np.float32)})
+            # the grounding head's maps: the asked thing in the first, nothing in the container's
+            out.append(sample(prompt_ids(self.tok, question), [(self.tok.encode(bbox_text(box)) + [self.tok.eos_id], 2)],
+                              [box, np.zeros(4)]))
         return out
 
     def batch(self, n, per_scene=4):

@@ -110,20 +110,23 @@ def bbox_at_start(policy, suite="single", episodes=100, split="train"):
     """Grounding before anything has moved: on `episodes` evaluation seeds, decode the explicit CoT of a Stage I model
     (policy: an eval.Policy in explicit mode) at t = 0 and compare its BBox with env.bbox of the first target; and ask
     it "where is the {first distractor object}" (a grounding question, data.GroundingQuestions) and compare with that
-    one's box.
-    Returns {"target": box_scores, "distractor": box_scores}."""
+    one's box; and ask it the same about the target ("target_asked": can the model find the target when the question
+    names it alone, without the instruction's container?).
+    Returns {"target": box_scores, "target_asked": box_scores, "distractor": box_scores}."""
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-    target, distractor = [], []
+    target, asked, distractor = [], [], []
     for i in range(episodes):
         obs, info = env.reset(seed=data.EVAL_SEED_START + i)
         task = info["task"]
         policy.reset(info["instruction"])
         target.append((parse_bbox(policy.chunk(obs)[1]), env.bbox(task.targets[0])))
+        cot = answer(policy, obs, data.QUESTIONS[0].format(task.names[task.targets[0]]))
+        asked.append((parse_bbox(cot), env.bbox(task.targets[0])))
         other = next(n for n in task.distractors if n.startswith("obj"))
         cot = answer(policy, obs, data.QUESTIONS[0].format(task.names[other]))
         distractor.append((parse_bbox(cot), env.bbox(other)))
     env.close()
-    return {"target": box_scores(target), "distractor": box_scores(distractor)}
+    return {"target": box_scores(target), "target_asked": box_scores(asked), "distractor": box_scores(distractor)}
 
 
 @torch.no_grad()

@@ -613,11 +613,13 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
                       for k, v in reliance.items()]), "",
             f"Grounding before anything has moved (`diagnostics.bbox_at_start`): on {grounding['target']['n']} evaluation "
             "seeds at t = 0, the BBox that the Stage I model writes in its CoT (explicit decoding) against `env.bbox` "
-            "of the target, and its answer to \"where is the {first distractor object}\" against that object's box "
-            "(a missing or malformed box counts as IoU 0). Target: mean IoU at least 0.5.", "",
+            "of the target, and its answers to \"where is the {target}\" and \"where is the {first distractor "
+            "object}\" against those objects' boxes (a missing or malformed box counts as IoU 0). Target: mean IoU "
+            "at least 0.5.", "",
             md_table(["what", "mean IoU", "IoU >= 0.5", "mean centre error (image widths)"],
                      [(w, f"{g['iou']:.2f}", f"{100 * g['hit']:.0f}%", f"{g['centre_err']:.3f}")
                       for w, g in (("target, in the CoT", grounding["target"]),
+                                   ("target, asked", grounding["target_asked"]),
                                    ("a distractor, asked", grounding["distractor"]))]), "",
             "![attention of the BBox positions](bbox_attention.png)", "",
             "Where the model looks while it writes the BBox: the attention of the positions that predict the four "

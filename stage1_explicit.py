@@ -93,6 +93,10 @@ class Args(TrainArgs):
     qa_batch: int = 16
     """grounding questions per step on fresh scenes ("where is the red cube @ BBox: [...]."), about distractors too;
     their L_cot (logged as L_qa) and L_ground join the loss (not in the paper; 0 switches them off)"""
+    qa_task: bool = True
+    """the first of every 4 grounding samples is the fresh scene's own task instead of a question: its instruction,
+    then the Subtask and BBox of its first target, and the grounding head's maps of it and its container, with the
+    gripper anywhere (--no-qa-task: questions only)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -436,7 +440,8 @@ def main(argv=None):
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
-    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start) if args.qa_batch else None
+    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task) \
+        if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)

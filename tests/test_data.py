@@ -410,6 +410,37 @@ def test_grounding_questions_ask_about_every_kind_of_thing_with_its_true_box(sin
     assert len(tok.encode("where is the red cube")) == 5                        # the question words are in the vocab
 
 
+def test_grounding_task_samples_ground_the_instruction_itself_with_the_gripper_anywhere(single):
+    """GroundingQuestions(task=True): the first sample of each fresh scene is its own task, the instruction, then the
+    Subtask and BBox of its first target (nothing after them), with the grounding head's maps of that target and
+    its container; the other samples of the scene stay questions, and the gripper is somewhere new in each scene."""
+    tok, _ = data.build_tokenizers(single)
+    b = data.GroundingQuestions(tok, seed=0, task=True).batch(8, per_scene=4)
+    envs = [sim.PickPlaceEnv(s, holdout=sim.HOLDOUT) for s in ("single", "long")]
+    for row, seed in ((0, data.QA_SEED_START), (4, data.QA_SEED_START + 1)):
+        prompt = tok.decode(b["instr"][row][b["instr"][row] > 0])
+        infos = [env.reset(seed=seed)[1] for env in envs]
+        match = [(env, i["task"]) for env, i in zip(envs, infos) if prompt == "<bos>" + data.prompt_text(i["instruction"])]
+        assert len(match) == 1, prompt                                 # the scene's own instruction
+        env, task = match[0]
+        obj, cont = task.targets[0], task.container
+        text = tok.decode(b["tokens"][row][b["cot_mask"][row]])
+        m = re.fullmatch(r"Subtask: reach toward the (.+)\. BBox: \[(<loc\d+>)(<loc\d+>)(<loc\d+>)(<loc\d+>)\]\.", text)
+        assert m and m.group(1) == task.names[obj], text                  # no Reasoning, no EOS: nothing to move
+        assert np.allclose([loc_value(w) for w in m.groups()[1:]], np.clip(env.bbox(obj), 0, 1 - 1e-9),
+                           atol=0.5 / N_LOC + 1e-6)
+        assert np.allclose(b["boxes"][row].numpy(), [env.bbox(obj), env.bbox(cont)], atol=1e-6)
+        roles = b["role"][row][b["cot_mask"][row]].tolist()
+        assert roles == [1] * roles.index(2) + [2] * (len(roles) - roles.index(2)) and roles[0] == 1
+        assert not b["act_mask"][row].any()
+        for q in range(row + 1, row + 4):                                  # the rest of the scene: questions
+            assert tok.decode(b["instr"][q][b["instr"][q] > 0]).split(" the ")[0] in ("<bos>where is", "<bos>find")
+            assert b["image"][q].equal(b["image"][row])
+    assert not np.allclose(b["state"][0, :2].numpy(), b["state"][4, :2].numpy())   # the gripper moved at random
+    plain = data.GroundingQuestions(tok, seed=0).batch(8, per_scene=4)
+    assert not (plain["role"] == 1).any()                                  # task=False: questions only
+
+
 def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(single, long):
     """Sampler(first_frac): the first rows of every batch are frames of two-target episodes that work on the first
     target (their Subtask names it, not the second); at 0 the batches are exactly those of before."""
