@@ -627,6 +627,8 @@ class DiTConfig:
     n_future: int = 4            # learned "future tokens" as in GR00T N1.5
     flow_steps: int = 4          # Euler steps at inference, as the official code
     tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
+    box_head: bool = False       # read the target's and the container's boxes off the VLM states (BoxReadout) and
+                                 # put them beside the state (stage3_flow.py --box-head; not in the paper)
 
 
 def timestep_embedding(tau, dim):
@@ -675,6 +677,29 @@ class DiTBlock(nn.Module):
         return torch.addcmul(x, g2, self.mlp(torch.addcmul(b2, self.ln2(x), s2)))
 
 
+class BoxReadout(nn.Module):
+    """VLM hidden states (B, T, d) -> (B, 8): the boxes [x1 y1 x2 y2] in [0, 1] of the current target and of the
+    container, each read by a learned query that attends to every non-padding state, then an MLP. Trained against
+    the true boxes (stage3_flow.py --box-head, L_box), it turns what the VLM knows of where things are into the 8
+    numbers that the eighth round's oracle DiT got from the simulator."""
+
+    def __init__(self, d, n_head=4):
+        super().__init__()
+        self.n_head = n_head
+        self.query = nn.Parameter(torch.randn(2, d) * 0.02)        # the target, the container
+        self.kv = nn.Linear(d, 2 * d)
+        self.mlp = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 4))
+
+    def forward(self, cond, cond_pad):
+        B, T, d = cond.shape
+        h = self.n_head
+        k, v = (x.view(B, T, h, d // h).transpose(1, 2) for x in self.kv(cond).chunk(2, -1))    # (B, h, T, dh)
+        q = self.query.view(1, 2, h, d // h).transpose(1, 2).expand(B, -1, -1, -1)            # (B, h, 2, dh)
+        mask = ~cond_pad[:, None, None] if cond_pad.any() else None
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(B, 2, d)
+        return torch.sigmoid(self.mlp(o)).flatten(1)                                            # (B, 8)
+
+
 class ActionExpert(nn.Module):
     """v_theta(a_tau, tau | h): inputs [state, future tokens, noised chunk] -> velocity of the chunk (B, H, D).
 
@@ -685,7 +710,8 @@ class ActionExpert(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.state_in = nn.Linear(len(cfg.state_cols), d)
+        self.boxes = BoxReadout(cfg.d_cond) if cfg.box_head else None
+        self.state_in = nn.Linear(len(cfg.state_cols) + 8 * cfg.box_head, d)
         self.future = nn.Parameter(torch.randn(cfg.n_future, d) * 0.02)
         self.action_in = nn.Linear(cfg.action_dim, d)
         self.pos = nn.Parameter(torch.randn(1 + cfg.n_future + cfg.horizon, d) * 0.02)
@@ -703,6 +729,8 @@ class ActionExpert(nn.Module):
         of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding)."""
         B, n_pre = state.shape[0], 1 + self.cfg.n_future
         state = state[:, list(self.cfg.state_cols)]                           # (B, S): all 4 by default
+        if self.boxes is not None:       # the boxes it reads itself; L_box alone trains them (no action gradient)
+            state = torch.cat([state, self.boxes(cond, cond_pad).detach()], 1)
         pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
         cond = self.cond_proj(cond)                                           # (B, T, d)
         kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]

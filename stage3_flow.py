@@ -76,6 +76,12 @@ class Args(TrainArgs):
     """a diagnostic, not a policy: the DiT also reads the true boxes of the current target and the container (8 more
     state numbers; eval.rollout hands them over from the sim). It measures what perfect perception would give the
     same VLM and DiT (README, eighth round)"""
+    box_head: bool = False
+    """the DiT reads the boxes of the current target and the container off the VLM states itself (model.BoxReadout,
+    trained by L_box against the true boxes) and puts them beside the state, as --oracle-boxes does with the true
+    ones (not in the paper)"""
+    w_box: float = 1.0
+    """weight of L_box, the L1 error of the box readout (with --box-head)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -140,7 +146,8 @@ def main(argv=None):
     dit_cfg = DiTConfig(**ck["dit_config"]) if warm else DiTConfig(
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
-        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()))
+        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
+        box_head=args.box_head)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
         dit.load_state_dict(ck["dit"])
@@ -167,6 +174,9 @@ def main(argv=None):
         cond, pad = dit_condition(model, batch)
         loss = flow_matching_loss(dit, batch["actions"], dit_state(batch, dit), cond, pad, samples=args.flow_samples)
         terms = {"L_act_con": loss}
+        if dit.boxes is not None:
+            terms["L_box"] = torch.nn.functional.l1_loss(dit.boxes(cond, pad), batch["boxes"].flatten(1))
+            loss = loss + args.w_box * terms["L_box"]
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 

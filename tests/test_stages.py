@@ -144,6 +144,46 @@ def test_stage3_oracle_boxes_is_a_diagnostic_that_reads_the_true_boxes(sim_datas
     assert steps == 6
 
 
+def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(sim_dataset, stage2_run, tmp_path):
+    """--box-head: the DiT reads the target's and container's boxes off the VLM states itself (model.BoxReadout):
+    L_box falls, the flow loss sends no gradient into the readout (the boxes are detached), the policy acts without
+    any boxes from the sim, and its chunk depends on the boxes it reads."""
+    import eval as E
+    import sim
+    from model import ActionExpert, DiTConfig, build_model, flow_matching_loss
+    out = str(tmp_path / "boxes")
+    stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
+                      "--steps", "40", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
+                      "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3", "--box-head"])
+    first, last = first_last(metrics(out), "L_box", n=1)
+    assert last < 0.7 * first, (first, last)
+    ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
+    assert ck["dit_config"]["box_head"] and tuple(ck["dit_config"]["state_cols"]) == (0, 1, 2, 3)
+    model, dit = build_model(ck), ActionExpert(DiTConfig(**ck["dit_config"]))
+    dit.load_state_dict(ck["dit"])
+    import data
+    from model import load_tokenizers
+    tok, fast = load_tokenizers(ck)
+    b = data.SequenceDataset(data.load_dataset(sim_dataset), tok, fast, mode="stage3").random_batch(4)
+    cond, pad = stage3_flow.dit_condition(model, b)
+    flow_matching_loss(dit, b["actions"], b["state"], cond, pad).backward()
+    assert all(p.grad is None for p in dit.boxes.parameters())            # no action gradient into the readout
+    assert dit.state_in.weight.grad is not None
+    policy = E.Policy(ck)
+    assert not policy.oracle
+    env = sim.PickPlaceEnv(suite="single", max_steps=6)
+    obs, info = env.reset(seed=0)
+    policy.reset(info["instruction"])
+    here, _ = policy.chunk(obs)                                            # no obs["boxes"]: it reads its own
+    with torch.no_grad():
+        policy.dit.boxes.mlp[-1].bias += 3.0                               # other boxes, same everything else
+    there, _ = policy.chunk(obs)
+    assert not np.allclose(here, there)
+    ok, steps, *_ = E.rollout(policy, env, 0)
+    env.close()
+    assert steps == 6
+
+
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
     """Stage III's flow loss alone lets the VLM forget how to read out a BBox; co-training on the grounding questions
     (--qa-batch) keeps the answers (measured on the main run: L_qa 6.2 without, 0.13 with)."""
