@@ -413,7 +413,7 @@ class GroundingQuestions:
     def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
-        task: the first sample of every scene is the scene's own task (task_sample), the rest are questions."""
+        task: the first sample of every scene is the scene's own task (see above), the rest are questions."""
         self.tok, self.horizon, self.task = tok, horizon, task
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])

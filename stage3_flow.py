@@ -138,6 +138,8 @@ def main(argv=None):
         if args.init_stage not in ("stage1", "stage2", "stage3"):
             raise SystemExit(f"--init-stage {args.init_stage!r}: use 'stage2', 'stage1' or 'stage3'")
         ck = load_checkpoint(args.init, args.init_stage)
+    if args.box_head and args.oracle_boxes:
+        raise SystemExit("--box-head reads the boxes off the VLM, --oracle-boxes gets the true ones: use one of them")
     warm = args.resume or args.init_stage == "stage3"      # the VLM and the DiT both come from a Stage III run
     source = ck["source_stage"] if warm else args.init_stage
     model = build_model(ck).to(device)

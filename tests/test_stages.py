@@ -182,6 +182,9 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     ok, steps, *_ = E.rollout(policy, env, 0)
     env.close()
     assert steps == 6
+    with pytest.raises(SystemExit, match="use one of them"):                # predicted or true boxes, not both
+        stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
+                          "--box-head", "--oracle-boxes"])
 
 
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
