@@ -450,8 +450,8 @@ class GroundingQuestions:
             question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(task.names[name])
             box = env.bbox(name)
             # the grounding head's maps: the asked thing in the first, nothing in the container's
-            out.append(sample(prompt_ids(self.tok, question), [(self.tok.encode(bbox_text(box)) + [self.tok.eos_id], 2)],
-                              [box, np.zeros(4)]))
+            answer = self.tok.encode(bbox_text(box)) + [self.tok.eos_id]
+            out.append(sample(prompt_ids(self.tok, question), [(answer, 2)], [box, np.zeros(4)]))
         return out
 
     def batch(self, n, per_scene=4):

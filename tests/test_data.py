@@ -420,7 +420,8 @@ def test_grounding_task_samples_ground_the_instruction_itself_with_the_gripper_a
     for row, seed in ((0, data.QA_SEED_START), (4, data.QA_SEED_START + 1)):
         prompt = tok.decode(b["instr"][row][b["instr"][row] > 0])
         infos = [env.reset(seed=seed)[1] for env in envs]
-        match = [(env, i["task"]) for env, i in zip(envs, infos) if prompt == "<bos>" + data.prompt_text(i["instruction"])]
+        match = [(env, i["task"]) for env, i in zip(envs, infos)
+                 if prompt == "<bos>" + data.prompt_text(i["instruction"])]
         assert len(match) == 1, prompt                                 # the scene's own instruction
         env, task = match[0]
         obj, cont = task.targets[0], task.container

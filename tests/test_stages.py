@@ -148,9 +148,10 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     """--box-head: the DiT reads the target's and container's boxes off the VLM states itself (model.BoxReadout):
     L_box falls, the flow loss sends no gradient into the readout (the boxes are detached), the policy acts without
     any boxes from the sim, and its chunk depends on the boxes it reads."""
+    import data
     import eval as E
     import sim
-    from model import ActionExpert, DiTConfig, build_model, flow_matching_loss
+    from model import ActionExpert, DiTConfig, build_model, flow_matching_loss, load_tokenizers
     out = str(tmp_path / "boxes")
     stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
                       "--steps", "40", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
@@ -161,8 +162,6 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     assert ck["dit_config"]["box_head"] and tuple(ck["dit_config"]["state_cols"]) == (0, 1, 2, 3)
     model, dit = build_model(ck), ActionExpert(DiTConfig(**ck["dit_config"]))
     dit.load_state_dict(ck["dit"])
-    import data
-    from model import load_tokenizers
     tok, fast = load_tokenizers(ck)
     b = data.SequenceDataset(data.load_dataset(sim_dataset), tok, fast, mode="stage3").random_batch(4)
     cond, pad = stage3_flow.dit_condition(model, b)
