@@ -54,7 +54,7 @@ MINOR = 1 / 3              # an axis is named only if it is at least this fracti
 STATE_STATS = {"low": [*map(float, sim.EE_LOW), 0.0], "high": [*map(float, sim.EE_HIGH), 1.0]}
 
 
-DEFAULT_EPISODES = {"single": 600, "long": 150}
+DEFAULT_EPISODES = {"single": 2400, "long": 600}   # 600 / 150 until the tenth round (README)
 
 
 def regenerate_hint(path):
@@ -460,6 +460,23 @@ class GroundingQuestions:
         while len(samples) < n:
             samples += self.scene(min(per_scene, n - len(samples)))
         return collate(samples, self.tok.pad_id)
+
+    def task_samples(self, n, tail):
+        """n fresh scenes, one sample each: the scene's task prompt followed by `tail` (the rest of a sequence, e.g.
+        stage3_tail's latent block) in place of its CoT text, with the boxes of the first target and its container.
+        Stage III's box readout learns on these where the gripper tells nothing (stage3_flow.py --box-fresh)."""
+        assert self.task, "task_samples needs GroundingQuestions(task=True)"
+        return [{**self.scene(1)[0], **tail} for _ in range(n)]
+
+
+def stage3_tail(tok, n_think=3):
+    """What follows the prompt in a Stage III sequence: <sot> <thinking> x n_think <eot> [IMG_NEXT x 16], as the
+    tokens / types / masks / roles of a sample (the same as SequenceDataset(mode="stage3") writes)."""
+    ids = [tok.start_think_id] + [tok.think_id] * n_think + [tok.end_think_id] + [tok.img_next_id] * N_IMG_NEXT
+    types = [TEXT] + [THINK] * n_think + [TEXT] + [IMG_NEXT] * N_IMG_NEXT
+    role = [0] + list(range(1, n_think + 1)) + [0] * (1 + N_IMG_NEXT)
+    return {"tokens": ids, "types": types, "cot_mask": [False] * len(ids), "act_mask": [False] * len(ids),
+            "role": role}
 
 
 def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256):

@@ -130,6 +130,29 @@ def bbox_at_start(policy, suite="single", episodes=100, split="train"):
 
 
 @torch.no_grad()
+def readout_at_start(policy, suite="single", episodes=100, seed_start=data.EVAL_SEED_START, split="train"):
+    """What the box readout of a --box-head Stage III policy (an eval.Policy) reads at t = 0 on `episodes` seeds from
+    seed_start, in the Stage III sequence that the policy acts on, against env.bbox of the first target and of the
+    container. Seeds from 0 are the demonstrations' layouts, from data.EVAL_SEED_START unseen ones: the gap between
+    the two says how much of the readout is memorised. Returns {"target": box_scores, "container": box_scores}."""
+    if policy.dit is None or policy.dit.boxes is None:
+        raise SystemExit("readout_at_start needs a Stage III checkpoint trained with --box-head")
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+    tail, pairs = data.stage3_tail(policy.tok), {"target": [], "container": []}
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed_start + i)
+        task = info["task"]
+        s = {"prefix": data.prompt_ids(policy.tok, info["instruction"]), **tail, "image": obs["image"],
+             "image_next": obs["image"], "state": data.normalize_state(obs["state"]),
+             "actions": np.zeros((data.HORIZON, 4), np.float32), "boxes": np.zeros((2, 4), np.float32)}
+        read = policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)))[0].view(2, 4)
+        pairs["target"].append((read[0].numpy(), env.bbox(task.targets[0])))
+        pairs["container"].append((read[1].numpy(), env.bbox(task.container)))
+    env.close()
+    return {k: box_scores(v) for k, v in pairs.items()}
+
+
+@torch.no_grad()
 def subtask_at_start(policy, suite="long", episodes=100, split="train"):
     """Does the CoT start with the right object? On `episodes` evaluation seeds at t = 0, decode the explicit CoT
     (policy: an eval.Policy in explicit mode, or anything with reset(instruction) and query(obs) -> {"cot"}) and

@@ -28,7 +28,7 @@ import torch
 import data
 import sim
 from diagnostics import (action_reliance, attention_png, bbox_at_start, bbox_attention, bench_model, collect_latents,
-                         effective_rank, frame_strip, latent_figure, subtask_at_start, write_png)
+                         effective_rank, frame_strip, latent_figure, readout_at_start, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -340,8 +340,8 @@ def machine_line():
 # ----------------------------------------------------------------------------------------------------------------
 @dataclass
 class Budget:
-    single_episodes: int = 600      # demonstrations (data.py)
-    long_episodes: int = 150
+    single_episodes: int = 2400     # demonstrations (data.py's defaults)
+    long_episodes: int = 600
     s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
     s2: int = 300                   # Stage II steps per sub-stage
     s3: int = 12000                 # Stage III steps
@@ -430,8 +430,10 @@ def run_ablations(root, B, timer, evaluate):
     base, out, trained = f"{root}/runs/ablations", {}, set()
     for name, (f1, f2, _) in ABLATIONS.items():
         runs, s1dir = f"{base}/{slug(name)}", f"{base}/stage1_{slug(' '.join(f1)) or 'full'}"
-        timer.run(f"ablation: train {name}", train_main, root, B, runs, flags1=f1, flags2=f2, s1=B.abl_s1,
-                  s2=B.abl_s2, s3=B.abl_s3, batch=16, s1dir=s1dir, train_s1=s1dir not in trained)
+        # the box readout learns on the demonstrations alone: fresh scenes need the Stage III sequence, which the
+        # variants without a curriculum do not write, and every variant gets the same Stage III
+        timer.run(f"ablation: train {name}", train_main, root, B, runs, flags1=f1, flags2=f2, flags3=["--box-fresh", "0"],
+                  s1=B.abl_s1, s2=B.abl_s2, s3=B.abl_s3, batch=16, s1dir=s1dir, train_s1=s1dir not in trained)
         trained.add(s1dir)
         pol = Policy(f"{runs}/stage3/ckpt.pt")
         r = timer.run(f"ablation: eval {name}", evaluate, pol, "single", B.abl_eval)
@@ -698,6 +700,9 @@ class Args:
     """calls per mode for --latency and --bench-model"""
     action_reliance: bool = False
     """for a Stage III --ckpt: its L_act_con on --data with own inputs, shuffled images and shuffled DiT state"""
+    box_readout: bool = False
+    """for a --box-head Stage III --ckpt: its box readout at t = 0 on --episodes seeds of --suite, the demonstrations'
+    layouts (seeds from 0) against unseen ones (the evaluation seeds)"""
     grounding: bool = False
     """for a Stage I --ckpt: image reliance per loss on --data, and on --episodes evaluation seeds of --suite the t = 0
     BBox IoU and which target the t = 0 Subtask names"""
@@ -746,6 +751,13 @@ def main(argv=None):
         print(f"t = 0 Subtask names the first target in {100 * v['first']:.0f}%, the second in "
               f"{100 * v['second']:.0f}%, something else in {100 * v['other']:.0f}% (n = {v['n']})")
         return
+    if args.box_readout:
+        policy, res = Policy(args.ckpt), {}
+        for name, start in (("demonstration layouts", 0), ("evaluation layouts", data.EVAL_SEED_START + args.seed)):
+            res[name] = readout_at_start(policy, args.suite, args.episodes, start, args.split)
+            print(f"{name}: " + "; ".join(f"{k} IoU {v['iou']:.3f}, centre error {v['centre_err']:.3f}"
+                                          for k, v in res[name].items()) + f" (n = {args.episodes})")
+        return res
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:

@@ -724,13 +724,14 @@ class ActionExpert(nn.Module):
         one = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 0.0]).repeat_interleave(d)
         self.register_buffer("ada_one", one, persistent=False)
 
-    def context(self, state, cond, cond_pad):
+    def context(self, state, cond, cond_pad, boxes=None):
         """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
-        of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding)."""
+        of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding).
+        boxes (B, 8): what a box-head DiT reads beside the state instead of its own readout's (training only)."""
         B, n_pre = state.shape[0], 1 + self.cfg.n_future
         state = state[:, list(self.cfg.state_cols)]                           # (B, S): all 4 by default
         if self.boxes is not None:       # the boxes it reads itself; L_box alone trains them (no action gradient)
-            state = torch.cat([state, self.boxes(cond, cond_pad).detach()], 1)
+            state = torch.cat([state, self.boxes(cond, cond_pad).detach() if boxes is None else boxes], 1)
         pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
         cond = self.cond_proj(cond)                                           # (B, T, d)
         kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
@@ -751,9 +752,9 @@ class ActionExpert(nn.Module):
             x = blk(x, mod, kv, mask)
         return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
 
-    def forward(self, a_tau, tau, state, cond, cond_pad):
+    def forward(self, a_tau, tau, state, cond, cond_pad, boxes=None):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
-        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad))
+        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes))
 
     def sample(self, noise, state, cond, cond_pad, steps=None):
         """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
@@ -776,15 +777,16 @@ def sample_tau(n, dist, device=None):
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 
 
-def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1):
+def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, boxes=None):
     """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III).
-    samples > 1 draws that many (eps, tau) per sample on the same condition h."""
+    samples > 1 draws that many (eps, tau) per sample on the same condition h. boxes: see ActionExpert.context."""
     if samples > 1:
         actions, state, cond, cond_pad = (x.repeat_interleave(samples, 0) for x in (actions, state, cond, cond_pad))
+        boxes = None if boxes is None else boxes.repeat_interleave(samples, 0)
     eps = torch.randn_like(actions)
     tau = sample_tau(actions.shape[0], dit.cfg.tau_dist, actions.device)
     a_tau = (1 - tau[:, None, None]) * eps + tau[:, None, None] * actions
-    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad), actions - eps)
+    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad, boxes), actions - eps)
 
 
 def euler_sample(velocity, noise, steps):

@@ -257,14 +257,18 @@ class Sampler:
                 raise ValueError("first_frac > 0 needs two-target (long) episodes in the data")
             self.pools.append((n_first, first))
 
-    def __call__(self):
+    def indices(self):
+        """The dataset indices of this rank's next batch."""
         idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
         row = 0
         for n_rows, frames in self.pools:
             idx[row:row + n_rows] = frames[self.rng.integers(0, len(frames), n_rows)]
             row += n_rows
         n = self.batch_size // world_size()
-        return self.dataset.batch(idx[rank() * n:(rank() + 1) * n])
+        return idx[rank() * n:(rank() + 1) * n]
+
+    def __call__(self):
+        return self.dataset.batch(self.indices())
 
 
 class Progress:

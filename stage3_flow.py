@@ -17,7 +17,7 @@ at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone
     python stage3_flow.py --quick
 """
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 
@@ -25,7 +25,8 @@ import data
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
-                             parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps)
+                             parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps,
+                             world_size)
 
 
 @dataclass
@@ -76,12 +77,21 @@ class Args(TrainArgs):
     """a diagnostic, not a policy: the DiT also reads the true boxes of the current target and the container (8 more
     state numbers; eval.rollout hands them over from the sim). It measures what perfect perception would give the
     same VLM and DiT (README, eighth round)"""
-    box_head: bool = False
+    box_head: bool = True
     """the DiT reads the boxes of the current target and the container off the VLM states itself (model.BoxReadout,
     trained by L_box against the true boxes) and puts them beside the state, as --oracle-boxes does with the true
-    ones (not in the paper)"""
+    ones (not in the paper; README, ninth and tenth rounds)"""
     w_box: float = 1.0
     """weight of L_box, the L1 error of the box readout (with --box-head)"""
+    box_fresh: int = 4
+    """with --box-head: this many fresh scenes per step (data.GroundingQuestions.task_samples, the gripper anywhere)
+    also train the readout by L_box, in the same VLM pass, so that it learns where things are on more layouts than
+    the demonstrations' (not in the paper; 0: off)"""
+    box_teacher: float = 0.5
+    """with --box-head: the fraction of samples whose DiT reads the true boxes, each number moved by Gaussian noise
+    of std --box-noise, instead of its readout's, so that it learns to trust boxes that are about right (0: off)"""
+    box_noise: float = 0.03
+    """std of the noise on the true boxes of --box-teacher, in image widths"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -139,7 +149,10 @@ def main(argv=None):
             raise SystemExit(f"--init-stage {args.init_stage!r}: use 'stage2', 'stage1' or 'stage3'")
         ck = load_checkpoint(args.init, args.init_stage)
     if args.box_head and args.oracle_boxes:
-        raise SystemExit("--box-head reads the boxes off the VLM, --oracle-boxes gets the true ones: use one of them")
+        raise SystemExit("--box-head reads the boxes off the VLM, --oracle-boxes gets the true ones: use one of them "
+                         "(--oracle-boxes --no-box-head)")
+    if not 0 <= args.box_teacher <= 1:
+        raise SystemExit(f"--box-teacher {args.box_teacher}: a fraction, in [0, 1]")
     warm = args.resume or args.init_stage == "stage3"      # the VLM and the DiT both come from a Stage III run
     source = ck["source_stage"] if warm else args.init_stage
     model = build_model(ck).to(device)
@@ -154,6 +167,12 @@ def main(argv=None):
     if warm:
         dit.load_state_dict(ck["dit"])
     mode = stage3_mode(source, dcfg)
+    if (args.box_fresh or args.box_teacher) and dit.boxes is None:
+        print("stage3: no box readout (--no-box-head), so --box-fresh and --box-teacher are off")
+        args = replace(args, box_fresh=0, box_teacher=0.0)
+    if args.box_fresh and mode != "stage3":     # the ablation variants without a curriculum
+        print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")
+        args = replace(args, box_fresh=0)
     dataset = build_dataset(args.data, mode, tok, fast, dcfg)
     start = ck["step"] if args.resume else 0
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
@@ -170,15 +189,38 @@ def main(argv=None):
     questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start) \
         if args.qa_batch and not args.freeze_vlm else None
 
+    fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True) \
+        if args.box_fresh and dit.boxes is not None else None
+    tail = data.stage3_tail(tok)
+
     def loss_fn(step):
-        batch = to_device(sample(), device)
+        samples = [dataset[int(i)] for i in sample.indices()]
+        n = len(samples)      # the demonstrations' rows; --box-fresh's scenes follow them in the same VLM pass
+        extra = fresh.task_samples(max(1, args.box_fresh // world_size()), tail) if fresh is not None else []
+        batch = to_device(data.collate(samples + extra, tok.pad_id), device)
         batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
         cond, pad = dit_condition(model, batch)
-        loss = flow_matching_loss(dit, batch["actions"], dit_state(batch, dit), cond, pad, samples=args.flow_samples)
-        terms = {"L_act_con": loss}
+        l_box, boxes = None, None
         if dit.boxes is not None:
-            terms["L_box"] = torch.nn.functional.l1_loss(dit.boxes(cond, pad), batch["boxes"].flatten(1))
-            loss = loss + args.w_box * terms["L_box"]
+            read, true = dit.boxes(cond, pad), batch["boxes"].flatten(1)
+            if extra:
+                l_fresh = torch.nn.functional.l1_loss(read[n:], true[n:])
+            read, true, cond, pad = read[:n], true[:n], cond[:n], pad[:n]
+            l_box = torch.nn.functional.l1_loss(read, true)
+            if args.box_teacher:          # some rows read the true boxes, a little off, instead of the readout's
+                noisy = (true + args.box_noise * torch.randn_like(true)).clamp(0, 1)
+                teach = torch.rand(len(true), 1, device=device) < args.box_teacher
+                boxes = torch.where(teach, noisy, read.detach())
+        demo = {k: batch[k][:n] for k in ("actions", "state", "boxes")}
+        loss = flow_matching_loss(dit, demo["actions"], dit_state(demo, dit), cond, pad, samples=args.flow_samples,
+                                  boxes=boxes)
+        terms = {"L_act_con": loss}
+        if l_box is not None:
+            terms["L_box"] = l_box
+            loss = loss + args.w_box * l_box
+        if extra:
+            terms["L_box_fresh"] = l_fresh
+            loss = loss + args.w_box * l_fresh
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 

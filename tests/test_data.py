@@ -442,6 +442,32 @@ def test_grounding_task_samples_ground_the_instruction_itself_with_the_gripper_a
     assert not (plain["role"] == 1).any()                                  # task=False: questions only
 
 
+def test_task_samples_put_the_stage3_tail_after_each_fresh_scenes_task(single):
+    """GroundingQuestions.task_samples(n, stage3_tail): n fresh scenes, each its own task's prompt followed by exactly
+    the latent block that SequenceDataset(mode="stage3") writes (no CoT, no action target), with the boxes of the
+    first target and its container: what Stage III's --box-fresh trains the box readout on."""
+    tok, fast = data.build_tokenizers(single)
+    tail = data.stage3_tail(tok)
+    s = data.SequenceDataset(single, tok, fast, mode="stage3")[3]
+    assert {k: s[k] for k in tail} == tail
+    b = data.collate(data.GroundingQuestions(tok, seed=0, task=True).task_samples(3, tail), tok.pad_id)
+    envs = {s: sim.PickPlaceEnv(s, holdout=sim.HOLDOUT) for s in ("single", "long")}
+    for row in range(3):
+        prompt = tok.decode(b["instr"][row][b["instr"][row] > 0])
+        match = [(env, i) for env in envs.values() for i in [env.reset(seed=data.QA_SEED_START + row)[1]]
+                 if prompt == "<bos>" + data.prompt_text(i["instruction"])]
+        assert len(match) == 1, prompt
+        env, info = match[0]
+        task = info["task"]
+        assert np.allclose(b["boxes"][row].numpy(), [env.bbox(task.targets[0]), env.bbox(task.container)], atol=1e-6)
+        after = b["tokens"][row][b["types"][row] != PAD].tolist()[-len(tail["tokens"]):]
+        assert after == tail["tokens"]
+    assert not b["cot_mask"].any() and not b["act_mask"].any()
+    assert not b["image"][0].equal(b["image"][1])                        # one scene per sample
+    with pytest.raises(AssertionError, match="task=True"):
+        data.GroundingQuestions(tok, seed=0).task_samples(2, tail)
+
+
 def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(single, long):
     """Sampler(first_frac): the first rows of every batch are frames of two-target episodes that work on the first
     target (their Subtask names it, not the second); at 0 the batches are exactly those of before."""

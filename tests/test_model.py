@@ -195,15 +195,16 @@ def test_flow_samples_pair_each_condition_with_its_own_actions():
     class Recorder(torch.nn.Module):
         cfg = DiTConfig(d_cond=4, horizon=2, action_dim=2)
 
-        def forward(self, a_tau, tau, state, cond, pad):
-            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad)
+        def forward(self, a_tau, tau, state, cond, pad, boxes):
+            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad, boxes=boxes)
             return torch.zeros_like(a_tau)
     B, k = 3, 4
     actions = torch.arange(B, dtype=torch.float)[:, None, None].expand(B, 2, 2)
     state, cond = actions[:, 0].clone(), actions[:, :1, :1].expand(B, 5, 4).clone()
     pad = torch.tensor([[False] * 5, [False] * 4 + [True], [False] * 3 + [True] * 2])
-    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k)
+    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k, boxes=state * 10)
     owner = torch.arange(B).repeat_interleave(k).float()
+    assert torch.equal(seen["boxes"][:, 0], owner * 10)
     assert seen["a_tau"].shape == (B * k, 2, 2) and seen["tau"].unique().numel() == B * k   # fresh draws
     assert torch.equal(seen["state"][:, 0], owner) and torch.equal(seen["cond"][:, 0, 0], owner)
     assert torch.equal(seen["pad"].sum(1), torch.tensor([0, 1, 2]).repeat_interleave(k))

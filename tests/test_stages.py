@@ -124,7 +124,7 @@ def test_stage3_oracle_boxes_is_a_diagnostic_that_reads_the_true_boxes(sim_datas
     out = str(tmp_path / "oracle")
     stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
                       "--steps", "3", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
-                      "--oracle-boxes"])
+                      "--oracle-boxes", "--no-box-head"])
     ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
     assert tuple(ck["dit_config"]["state_cols"]) == tuple(range(12))
     policy = E.Policy(ck)
@@ -181,9 +181,57 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     ok, steps, *_ = E.rollout(policy, env, 0)
     env.close()
     assert steps == 6
+    from diagnostics import readout_at_start
+    with torch.no_grad():
+        policy.dit.boxes.mlp[-1].bias -= 3.0
+    r = readout_at_start(policy, episodes=2, seed_start=0)
+    assert r["target"]["n"] == 2 and 0 <= r["target"]["iou"] <= 1 and 0 < r["container"]["centre_err"] < 1
+    with torch.no_grad():                    # a readout pushed to the image's corner is far from every box
+        policy.dit.boxes.mlp[-1].bias += 30.0
+    assert readout_at_start(policy, episodes=2, seed_start=0)["target"]["iou"] == 0
+    with pytest.raises(SystemExit, match="--box-head"):
+        readout_at_start(E.Policy(os.path.join(stage2_run, "ckpt.pt"), mode="latent"), episodes=1)
     with pytest.raises(SystemExit, match="use one of them"):                # predicted or true boxes, not both
         stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
                           "--box-head", "--oracle-boxes"])
+
+
+def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_true_boxes(sim_dataset, stage2_run,
+                                                                                          tmp_path, monkeypatch):
+    """--box-teacher 1 --box-noise 0: the DiT reads every row's true boxes, not its readout's; with noise they are
+    moved a little. --box-fresh: L_box also on fresh task scenes, in the same VLM pass, logged as L_box_fresh. Both are
+    off without a box readout (--no-box-head)."""
+    seen = {"batches": [], "boxes": []}
+    to_device, flow = stage3_flow.to_device, stage3_flow.flow_matching_loss
+
+    def record_batch(b, device):
+        seen["batches"].append(b)
+        return to_device(b, device)
+
+    def record_boxes(dit, actions, state, cond, pad, samples=1, boxes=None):
+        seen["boxes"].append((seen["batches"][-1]["boxes"].flatten(1)[:len(actions)], boxes))
+        return flow(dit, actions, state, cond, pad, samples=samples, boxes=boxes)
+    monkeypatch.setattr(stage3_flow, "to_device", record_batch)
+    monkeypatch.setattr(stage3_flow, "flow_matching_loss", record_boxes)
+    base = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "8",
+            "--dit-d-model", "32", "--dit-layers", "2", "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3"]
+    stage3_flow.main(base + ["--out", str(tmp_path / "t"), "--steps", "40", "--box-head", "--box-teacher", "1",
+                             "--box-noise", "0", "--box-fresh", "4"])
+    for true, fed in seen["boxes"]:
+        assert torch.allclose(fed, true.clamp(0, 1))                       # the flow step saw the true boxes
+    assert len(seen["batches"][-1]["boxes"]) == 8 + 4                       # the fresh scenes ride in the same pass
+    assert all(0 < r["L_box_fresh"] < 1 for r in metrics(str(tmp_path / "t")))
+    seen["boxes"].clear()
+    stage3_flow.main(base + ["--out", str(tmp_path / "n"), "--steps", "2", "--box-head", "--box-teacher", "1"])
+    for true, fed in seen["boxes"]:
+        off = (fed - true.clamp(0, 1)).abs()
+        assert 0 < off.mean() < 0.05 and fed.min() >= 0 and fed.max() <= 1   # about right, never the same
+    seen["boxes"].clear()
+    stage3_flow.main(base + ["--out", str(tmp_path / "p"), "--steps", "2", "--box-teacher", "0"])
+    assert all(fed is None for _, fed in seen["boxes"])                    # at 0: the readout's own boxes
+    seen["boxes"].clear()
+    stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--steps", "2", "--no-box-head"])
+    assert all(fed is None for _, fed in seen["boxes"]) and len(seen["batches"][-1]["boxes"]) == 8   # both off
 
 
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
