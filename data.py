@@ -419,15 +419,23 @@ class GroundingQuestions:
         self.rng = np.random.default_rng([block, seed, 11])
         self.next_seed = QA_SEED_START + QA_BLOCK * block
 
-    def scene(self, n_questions):
-        """One fresh scene and up to n_questions samples about different things in it."""
-        env = self.envs["single" if self.rng.random() < 0.5 else "long"]
+    def scene(self, n_questions, placed=False):
+        """One fresh scene and up to n_questions samples about different things in it. placed: a `long` scene whose
+        first target already rests in the container, where the expert puts it, so that the task sample is about the
+        second target."""
+        env = self.envs["long" if placed else "single" if self.rng.random() < 0.5 else "long"]
         assert self.next_seed < EVAL_SEED_START
         _, info = env.reset(seed=self.next_seed)
         self.next_seed += 1
+        task = info["task"]
+        if placed:           # ScriptedExpert._slot of the first target: 3.2 cm before the container's centre
+            c, kind = env.body_pos(task.container), task.kind(task.container)
+            dx, dy = self.rng.uniform(-0.008, 0.008, 2)
+            env.place(task.targets[0], [c[0] + dx, c[1] - 0.032 + dy, c[2] + sim.BASE_TOP[kind] + sim.HALF],
+                      self.rng.uniform(0, np.pi))
         env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
         sim.mujoco.mj_forward(env.model, env.data)
-        image, task = env.render(), info["task"]
+        image = env.render()
         state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
 
         def sample(prefix, parts, boxes):   # parts: [(ids, role)], all of them CoT text
@@ -440,8 +448,9 @@ class GroundingQuestions:
         out = []
         if self.task and n_questions > 0:
             # the task itself, as a demonstration's first frame would write it, but with the gripper anywhere: the
-            # Subtask and BBox of the first target (the Reasoning is about a motion there is none of)
-            obj, cont = task.targets[0], task.container
+            # Subtask and BBox of the first target (the Reasoning is about a motion there is none of), or of the
+            # second once the first is placed
+            obj, cont = task.targets[1 if placed else 0], task.container
             subtask = f"Subtask: {subtask_text('reach', task.names[obj], task.names[cont])}."
             out.append(sample(prompt_ids(self.tok, task.instruction),
                               [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
@@ -461,12 +470,13 @@ class GroundingQuestions:
             samples += self.scene(min(per_scene, n - len(samples)))
         return collate(samples, self.tok.pad_id)
 
-    def task_samples(self, n, tail):
+    def task_samples(self, n, tail, placed=0.0):
         """n fresh scenes, one sample each: the scene's task prompt followed by `tail` (the rest of a sequence, e.g.
-        stage3_tail's latent block) in place of its CoT text, with the boxes of the first target and its container.
-        Stage III's box readout learns on these where the gripper tells nothing (stage3_flow.py --box-fresh)."""
+        stage3_tail's latent block) in place of its CoT text, with the boxes of the current target and its container.
+        Stage III's box readout learns on these where the gripper tells nothing (stage3_flow.py --box-fresh). A
+        fraction `placed` of them are `long` scenes with the first target already placed (scene(placed=True))."""
         assert self.task, "task_samples needs GroundingQuestions(task=True)"
-        return [{**self.scene(1)[0], **tail} for _ in range(n)]
+        return [{**self.scene(1, placed=bool(placed) and self.rng.random() < placed)[0], **tail} for _ in range(n)]
 
 
 def stage3_tail(tok, n_think=3):

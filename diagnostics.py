@@ -135,21 +135,58 @@ def readout_at_start(policy, suite="single", episodes=100, seed_start=data.EVAL_
     seed_start, in the Stage III sequence that the policy acts on, against env.bbox of the first target and of the
     container. Seeds from 0 are the demonstrations' layouts, from data.EVAL_SEED_START unseen ones: the gap between
     the two says how much of the readout is memorised. Returns {"target": box_scores, "container": box_scores}."""
-    if policy.dit is None or policy.dit.boxes is None:
-        raise SystemExit("readout_at_start needs a Stage III checkpoint trained with --box-head")
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-    tail, pairs = data.stage3_tail(policy.tok), {"target": [], "container": []}
+    pairs = {"target": [], "container": []}
     for i in range(episodes):
         obs, info = env.reset(seed=seed_start + i)
         task = info["task"]
-        s = {"prefix": data.prompt_ids(policy.tok, info["instruction"]), **tail, "image": obs["image"],
-             "image_next": obs["image"], "state": data.normalize_state(obs["state"]),
-             "actions": np.zeros((data.HORIZON, 4), np.float32), "boxes": np.zeros((2, 4), np.float32)}
-        read = policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)))[0].view(2, 4)
-        pairs["target"].append((read[0].numpy(), env.bbox(task.targets[0])))
-        pairs["container"].append((read[1].numpy(), env.bbox(task.container)))
+        read = read_boxes(policy, obs, info["instruction"])
+        pairs["target"].append((read[0], env.bbox(task.targets[0])))
+        pairs["container"].append((read[1], env.bbox(task.container)))
     env.close()
     return {k: box_scores(v) for k, v in pairs.items()}
+
+
+@torch.no_grad()
+def read_boxes(policy, obs, instruction):
+    """The (2, 4) boxes [current target, container] that a --box-head Stage III policy reads off one observation."""
+    if policy.dit is None or policy.dit.boxes is None:
+        raise SystemExit("the box readout needs a Stage III checkpoint trained with --box-head")
+    s = {"prefix": data.prompt_ids(policy.tok, instruction), **data.stage3_tail(policy.tok), "image": obs["image"],
+         "image_next": obs["image"], "state": data.normalize_state(obs["state"]),
+         "actions": np.zeros((data.HORIZON, 4), np.float32), "boxes": np.zeros((2, 4), np.float32)}
+    return policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)))[0].view(2, 4).numpy()
+
+
+@torch.no_grad()
+def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, split="train"):
+    """`long`: does the readout's current-target box move on to the second object once the first is placed? The
+    scripted expert drives each episode until it turns to the second target; there the readout's target box is
+    compared with both objects' boxes. Returns {"second": box_scores against the second object, "first": against the
+    first, "nearer_first": the fraction of episodes whose box centre lies nearer the first object, "n"}."""
+    env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT, split=split)
+    second, first, nearer = [], [], []
+    centre = lambda b: (np.asarray(b[:2]) + np.asarray(b[2:])) / 2
+    for i in range(episodes):
+        obs, info = env.reset(seed=seed_start + i)
+        task, expert = info["task"], sim.ScriptedExpert(env, seed=seed_start + i)
+        for _ in range(env.max_steps):
+            a = expert.act(obs)
+            if expert.target_index == 1:
+                break
+            obs, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                break
+        if expert.target_index != 1:
+            continue                       # the expert failed its first placement: nothing to ask
+        read = read_boxes(policy, obs, info["instruction"])[0]
+        b1, b2 = env.bbox(task.targets[0]), env.bbox(task.targets[1])
+        second.append((read, b2))
+        first.append((read, b1))
+        nearer.append(np.linalg.norm(centre(read) - centre(b1)) < np.linalg.norm(centre(read) - centre(b2)))
+    env.close()
+    return {"second": box_scores(second), "first": box_scores(first), "nearer_first": float(np.mean(nearer)),
+            "n": len(nearer)}
 
 
 @torch.no_grad()

@@ -28,7 +28,8 @@ import torch
 import data
 import sim
 from diagnostics import (action_reliance, attention_png, bbox_at_start, bbox_attention, bench_model, collect_latents,
-                         effective_rank, frame_strip, latent_figure, readout_at_start, subtask_at_start, write_png)
+                         effective_rank, frame_strip, latent_figure, readout_after_first, readout_at_start,
+                         subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -702,7 +703,8 @@ class Args:
     """for a Stage III --ckpt: its L_act_con on --data with own inputs, shuffled images and shuffled DiT state"""
     box_readout: bool = False
     """for a --box-head Stage III --ckpt: its box readout at t = 0 on --episodes seeds of --suite, the demonstrations'
-    layouts (seeds from 0) against unseen ones (the evaluation seeds)"""
+    layouts (seeds from 0) against unseen ones (the evaluation seeds); with --suite long also once the first object
+    is placed"""
     grounding: bool = False
     """for a Stage I --ckpt: image reliance per loss on --data, and on --episodes evaluation seeds of --suite the t = 0
     BBox IoU and which target the t = 0 Subtask names"""
@@ -757,6 +759,12 @@ def main(argv=None):
             res[name] = readout_at_start(policy, args.suite, args.episodes, start, args.split)
             print(f"{name}: " + "; ".join(f"{k} IoU {v['iou']:.3f}, centre error {v['centre_err']:.3f}"
                                           for k, v in res[name].items()) + f" (n = {args.episodes})")
+        if args.suite == "long":
+            r = res["after the first placement"] = readout_after_first(policy, args.episodes,
+                                                                      data.EVAL_SEED_START + args.seed, args.split)
+            print(f"long, evaluation layouts, once the expert turns to the second object: the target box has IoU "
+                  f"{r['second']['iou']:.3f} with the second object, {r['first']['iou']:.3f} with the first (placed) "
+                  f"one, and lies nearer the first in {100 * r['nearer_first']:.0f}% (n = {r['n']})")
         return res
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)

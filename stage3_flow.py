@@ -87,6 +87,9 @@ class Args(TrainArgs):
     """with --box-head: this many fresh scenes per step (data.GroundingQuestions.task_samples, the gripper anywhere)
     also train the readout by L_box, in the same VLM pass, so that it learns where things are on more layouts than
     the demonstrations' (not in the paper; 0: off)"""
+    box_placed: float = 0.0
+    """the fraction of the --box-fresh scenes that are `long` ones with the first object already in the container,
+    so that the readout learns to move on to the second (not measured in closed loop yet; 0: off)"""
     box_teacher: float = 0.5
     """with --box-head: the fraction of samples whose DiT reads the true boxes, each number moved by Gaussian noise
     of std --box-noise, instead of its readout's, so that it learns to trust boxes that are about right (0: off)"""
@@ -189,14 +192,19 @@ def main(argv=None):
     questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start) \
         if args.qa_batch and not args.freeze_vlm else None
 
+    # --box-fresh draws its scenes from the same seed block as --qa-batch (the same layouts, other grippers)
     fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True) \
-        if args.box_fresh and dit.boxes is not None else None
+        if args.box_fresh else None
+    if fresh is not None and (args.steps - start) * max(1, args.box_fresh // world_size()) > data.QA_BLOCK:
+        raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
+                         f"block of seeds holds ({data.QA_BLOCK} per process): fewer of them, or more processes")
     tail = data.stage3_tail(tok)
 
     def loss_fn(step):
         samples = [dataset[int(i)] for i in sample.indices()]
         n = len(samples)      # the demonstrations' rows; --box-fresh's scenes follow them in the same VLM pass
-        extra = fresh.task_samples(max(1, args.box_fresh // world_size()), tail) if fresh is not None else []
+        extra = [] if fresh is None else \
+            fresh.task_samples(max(1, args.box_fresh // world_size()), tail, args.box_placed)
         batch = to_device(data.collate(samples + extra, tok.pad_id), device)
         batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
         cond, pad = dit_condition(model, batch)

@@ -466,6 +466,19 @@ def test_task_samples_put_the_stage3_tail_after_each_fresh_scenes_task(single):
     assert not b["image"][0].equal(b["image"][1])                        # one scene per sample
     with pytest.raises(AssertionError, match="task=True"):
         data.GroundingQuestions(tok, seed=0).task_samples(2, tail)
+    # placed=1: `long` scenes whose first target already rests in the container; the boxes are the second's
+    g = data.GroundingQuestions(tok, seed=0, task=True)
+    env = envs["long"]
+    for row, s in enumerate(g.task_samples(2, tail, placed=1.0)):
+        _, info = env.reset(seed=data.QA_SEED_START + row)
+        task = info["task"]
+        assert s["prefix"] == data.prompt_ids(tok, info["instruction"]) and len(task.targets) == 2
+        assert np.allclose(s["boxes"], [env.bbox(task.targets[1]), env.bbox(task.container)], atol=1e-6)
+    g = data.GroundingQuestions(tok, seed=0, task=True)
+    first = g.scene(1, placed=True)[0]
+    assert g.envs["long"].in_container(g.envs["long"].task.targets[0])  # where the expert would have put it
+    text = tok.decode(first["tokens"])
+    assert g.envs["long"].task.names[g.envs["long"].task.targets[1]] in text.split("BBox")[0], text
 
 
 def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(single, long):

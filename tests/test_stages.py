@@ -181,11 +181,14 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     ok, steps, *_ = E.rollout(policy, env, 0)
     env.close()
     assert steps == 6
-    from diagnostics import readout_at_start
+    from diagnostics import readout_after_first, readout_at_start
     with torch.no_grad():
         policy.dit.boxes.mlp[-1].bias -= 3.0
     r = readout_at_start(policy, episodes=2, seed_start=0)
     assert r["target"]["n"] == 2 and 0 <= r["target"]["iou"] <= 1 and 0 < r["container"]["centre_err"] < 1
+    r = readout_after_first(policy, episodes=2, seed_start=0)           # the expert places seeds 0 and 1's first
+    assert r["n"] == 2 and r["second"]["n"] == 2 and r["nearer_first"] in (0, 0.5, 1)
+    assert r["second"]["centre_err"] != r["first"]["centre_err"]        # one box against two different objects
     with torch.no_grad():                    # a readout pushed to the image's corner is far from every box
         policy.dit.boxes.mlp[-1].bias += 30.0
     assert readout_at_start(policy, episodes=2, seed_start=0)["target"]["iou"] == 0
@@ -229,6 +232,8 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
     seen["boxes"].clear()
     stage3_flow.main(base + ["--out", str(tmp_path / "p"), "--steps", "2", "--box-teacher", "0"])
     assert all(fed is None for _, fed in seen["boxes"])                    # at 0: the readout's own boxes
+    with pytest.raises(SystemExit, match="one block of seeds"):             # fresh scenes never repeat
+        stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--box-fresh", "5", "--steps", "10001"])
     seen["boxes"].clear()
     stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--steps", "2", "--no-box-head"])
     assert all(fed is None for _, fed in seen["boxes"]) and len(seen["batches"][-1]["boxes"]) == 8   # both off
