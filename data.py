@@ -410,11 +410,13 @@ class GroundingQuestions:
     {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
     itself, not only a question, is grounded where the gripper tells nothing."""
 
-    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
-        task: the first sample of every scene is the scene's own task (see above), the rest are questions."""
-        self.tok, self.horizon, self.task = tok, horizon, task
+        task: the first sample of every scene is the scene's own task (see above), the rest are questions.
+        place_box: the task sample's second box is where its target goes (sim.PickPlaceEnv.place_bbox), not the
+        container's (SequenceDataset's place_box)."""
+        self.tok, self.horizon, self.task, self.place_box = tok, horizon, task, place_box
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
         self.next_seed = QA_SEED_START + QA_BLOCK * block
@@ -454,7 +456,8 @@ class GroundingQuestions:
             subtask = f"Subtask: {subtask_text('reach', task.names[obj], task.names[cont])}."
             out.append(sample(prompt_ids(self.tok, task.instruction),
                               [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
-                              [env.bbox(obj), env.bbox(cont)]))
+                              [env.bbox(obj), env.place_bbox(1 if placed else 0) if self.place_box
+                               else env.bbox(cont)]))
         for name in self.rng.permutation(list(task.names))[:n_questions - len(out)]:
             question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(task.names[name])
             box = env.bbox(name)
@@ -477,6 +480,22 @@ class GroundingQuestions:
         fraction `placed` of them are `long` scenes with the first target already placed (scene(placed=True))."""
         assert self.task, "task_samples needs GroundingQuestions(task=True)"
         return [{**self.scene(1, placed=bool(placed) and self.rng.random() < placed)[0], **tail} for _ in range(n)]
+
+
+def place_bboxes(d):
+    """Per step of a loaded dataset, the box of where its current target (segment_target) goes: the scripted expert's
+    slot in the container (sim.slot_offset, without its jitter), as big as the target's box (sim.slot_bbox). In `long`
+    the second target's slot lies opposite wherever the first came to rest, so only the image tells it."""
+    k, c = d["segment_target"], d["container_pos"].astype(np.float64)
+    single = np.isnan(d["object_pos"][:, -1, 0])
+    first = d["object_pos"][:, 0, :2] - c[:, :2]
+    slot = np.where(single[:, None], 0.0, np.where((k == 0)[:, None], sim.slot_offset(2, 0, first),
+                                                   sim.slot_offset(2, 1, first)))
+    env = sim.PickPlaceEnv()           # only for its camera, which never moves
+    sim.mujoco.mj_forward(env.model, env.data)
+    out = env.slot_bbox(c, slot, d["object_bboxes"][np.arange(len(k)), k])
+    env.close()
+    return out.astype(np.float32)
 
 
 def stage3_tail(tok, n_think=3):
@@ -524,11 +543,12 @@ class SequenceDataset:
     img_next (default: True, False for "nocot") puts the 16 <img_next> tokens in (nocot + img_next = the "latent
     visual only" ablation); actions (default: False for "stage3" only) puts " Action:" FAST [EOS] in.
     future: the frame the img_next latents predict, "next" (t+1, as the paper) or "chunk_end" (t+H), clipped to the
-    episode's last frame. episodes: the episode indices to use (default all).
+    episode's last frame. episodes: the episode indices to use (default all). place_box: each sample's "boxes" are
+    [current target, where it goes (place_bboxes)] instead of [current target, container].
     """
 
     def __init__(self, d, tok, fast, mode="stage1", img_next=None, actions=None, future="next", horizon=HORIZON,
-                 episodes=None):
+                 episodes=None, place_box=False):
         if future not in ("next", "chunk_end"):
             raise ValueError(f"future {future!r}: use 'next' or 'chunk_end'")
         self.n_think, self.explicit = _parse_mode(mode)
@@ -537,6 +557,8 @@ class SequenceDataset:
         self.actions = (mode != "stage3") if actions is None else bool(actions)
         self.data, self.images = d, d["images"]
         self.bbox, self.container_bbox = d["bbox"], d["container_bbox"]   # what the grounding head must find
+        if place_box:          # the "boxes" label's second box: where the target goes, not the whole container
+            self.container_bbox = place_bboxes(d)
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
         self.episode = d["episode"]

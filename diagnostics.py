@@ -134,15 +134,17 @@ def readout_at_start(policy, suite="single", episodes=100, seed_start=data.EVAL_
     """What the box readout of a --box-head Stage III policy (an eval.Policy) reads at t = 0 on `episodes` seeds from
     seed_start, in the Stage III sequence that the policy acts on, against env.bbox of the first target and of the
     container. Seeds from 0 are the demonstrations' layouts, from data.EVAL_SEED_START unseen ones: the gap between
-    the two says how much of the readout is memorised. Returns {"target": box_scores, "container": box_scores}."""
+    the two says how much of the readout is memorised. Returns {"target": box_scores, "container": box_scores}, or
+    "place" (against env.place_bbox of the first target) for "container" when the readout reads that (--place-box)."""
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-    pairs = {"target": [], "container": []}
+    second = "place" if policy.dit.cfg.place_box else "container"
+    pairs = {"target": [], second: []}
     for i in range(episodes):
         obs, info = env.reset(seed=seed_start + i)
         task = info["task"]
         read = read_boxes(policy, obs, info["instruction"])
         pairs["target"].append((read[0], env.bbox(task.targets[0])))
-        pairs["container"].append((read[1], env.bbox(task.container)))
+        pairs[second].append((read[1], env.place_bbox(0) if second == "place" else env.bbox(task.container)))
     env.close()
     return {k: box_scores(v) for k, v in pairs.items()}
 
@@ -163,9 +165,10 @@ def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, s
     """`long`: does the readout's current-target box move on to the second object once the first is placed? The
     scripted expert drives each episode until it turns to the second target; there the readout's target box is
     compared with both objects' boxes. Returns {"second": box_scores against the second object, "first": against the
-    first, "nearer_first": the fraction of episodes whose box centre lies nearer the first object, "n"}."""
+    first, "nearer_first": the fraction of episodes whose box centre lies nearer the first object, "n"}, and for a
+    --place-box readout "place": its second box against where the second object goes (env.place_bbox(1))."""
     env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT, split=split)
-    second, first, nearer = [], [], []
+    second, first, nearer, place = [], [], [], []
     centre = lambda b: (np.asarray(b[:2]) + np.asarray(b[2:])) / 2
     for i in range(episodes):
         obs, info = env.reset(seed=seed_start + i)
@@ -179,14 +182,16 @@ def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, s
                 break
         if expert.target_index != 1:
             continue                       # the expert failed its first placement: nothing to ask
-        read = read_boxes(policy, obs, info["instruction"])[0]
+        read, read_place = read_boxes(policy, obs, info["instruction"])
         b1, b2 = env.bbox(task.targets[0]), env.bbox(task.targets[1])
+        place.append((read_place, env.place_bbox(1)))
         second.append((read, b2))
         first.append((read, b1))
         nearer.append(np.linalg.norm(centre(read) - centre(b1)) < np.linalg.norm(centre(read) - centre(b2)))
     env.close()
-    return {"second": box_scores(second), "first": box_scores(first), "nearer_first": float(np.mean(nearer)),
-            "n": len(nearer)}
+    out = {"second": box_scores(second), "first": box_scores(first), "nearer_first": float(np.mean(nearer)),
+           "n": len(nearer)}
+    return {**out, "place": box_scores(place)} if policy.dit.cfg.place_box else out
 
 
 @torch.no_grad()

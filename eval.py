@@ -765,6 +765,9 @@ def main(argv=None):
             print(f"long, evaluation layouts, once the expert turns to the second object: the target box has IoU "
                   f"{r['second']['iou']:.3f} with the second object, {r['first']['iou']:.3f} with the first (placed) "
                   f"one, and lies nearer the first in {100 * r['nearer_first']:.0f}% (n = {r['n']})")
+            if "place" in r:
+                print(f"  and its place box (where the second object goes) has IoU {r['place']['iou']:.3f}, centre "
+                      f"error {r['place']['centre_err']:.3f}")
         return res
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)

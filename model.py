@@ -629,6 +629,7 @@ class DiTConfig:
     tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
     box_head: bool = False       # read the target's and the container's boxes off the VLM states (BoxReadout) and
                                  # put them beside the state (stage3_flow.py --box-head; not in the paper)
+    place_box: bool = False      # its second box is where the target goes, not the container (--place-box)
 
 
 def timestep_embedding(tau, dim):

@@ -44,6 +44,7 @@ RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15), "blue": (0.12, 0.25
 OBJECT_COLOURS, SHAPES = ("red", "green", "blue", "yellow"), ("cube", "cylinder")
 CONTAINER_COLOURS, KINDS = ("blue", "red", "white"), ("bowl", "plate", "basket")
 BASE_TOP = {"bowl": 0.006, "plate": 0.008, "basket": 0.006}   # height of the surface an object rests on
+PLACE_Z = 0.007 + HALF                # a placed object's centre above its container's origin (BASE_TOP's mean)
 INNER = {"bowl": 0.07, "plate": 0.075, "basket": 0.068}       # inner radius (basket: inner half-width)
 WALL_H = 0.035
 HOLDOUT = (("red", "cube", "bowl"), ("green", "cylinder", "plate"),   # a suggested generalisation split
@@ -274,6 +275,20 @@ class PickPlaceEnv(gym.Env):
         uv = self.project(pts) / self.image_size
         return np.clip(np.concatenate([uv.min(0), uv.max(0)]), 0, 1)
 
+    def slot_bbox(self, cont_pos, slot, box):
+        """Normalised image box of a target put down at `slot` (slot_offset) in a container at cont_pos, as big as the
+        target's own box `box` (..., 4) (vectorised over leading dims): where the expert will lower it."""
+        cont_pos = np.asarray(cont_pos, float)
+        rest = np.concatenate([cont_pos[..., :2] + slot, cont_pos[..., 2:] + PLACE_Z], -1)
+        centre, half = self.project(rest) / self.image_size, (np.asarray(box)[..., 2:] - np.asarray(box)[..., :2]) / 2
+        return np.clip(np.concatenate([centre - half, centre + half], -1), 0, 1)
+
+    def place_bbox(self, index):
+        """slot_bbox of target `index` of the current task, where the scripted expert puts it (without its jitter)."""
+        task, c = self.task, self.body_pos(self.task.container)
+        slot = slot_offset(len(task.targets), index, self.body_pos(task.targets[0])[:2] - c[:2])
+        return self.slot_bbox(c, slot, self.bbox(task.targets[index]))
+
     # --- gymnasium API
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -361,6 +376,18 @@ class PickPlaceEnv(gym.Env):
 HOLD_DIST = 0.025    # metres: a target farther than this from the end effector is not in the hand
 
 
+def slot_offset(n_targets, index, first_rel):
+    """Where target `index` goes in the container, (x, y) from its centre: the centre (single), or two spots 6.4 cm
+    apart (long), the first 3.2 cm before the centre, the second opposite wherever the first came to rest (first_rel:
+    the first target's x, y from the container's centre; arrays of any leading shape)."""
+    first_rel = np.asarray(first_rel, float)
+    if n_targets == 1:
+        return np.zeros_like(first_rel)
+    if index == 0:
+        return np.broadcast_to([0.0, -0.032], first_rel.shape).copy()
+    return -0.032 * first_rel / (np.linalg.norm(first_rel, axis=-1, keepdims=True) + 1e-9)
+
+
 class ScriptedExpert:
     """reach above the target, descend, close, lift, carry over the container, lower, open, retreat (then the next
     target in `long`). Reads ground truth from the env; small seeded jitter in goals, heights, waits and actions.
@@ -395,13 +422,8 @@ class ScriptedExpert:
             self.phase = "descend"
 
     def _slot(self, cont):
-        """Where this target goes in the container: the centre (single), or two spots 6.4 cm apart (long)."""
-        if len(self.task.targets) == 1:
-            return self.place_jitter
-        if self.target_index == 0:
-            return np.array([0.0, -0.032]) + self.place_jitter
         first = self.env.body_pos(self.task.targets[0])[:2] - cont[:2]
-        return -0.032 * first / (np.linalg.norm(first) + 1e-9) + self.place_jitter   # opposite the first object
+        return slot_offset(len(self.task.targets), self.target_index, first) + self.place_jitter
 
     def act(self, obs=None):
         env = self.env

@@ -351,10 +351,11 @@ def save_on_rank0(path, stage, **parts):
         save_checkpoint(path, stage, **parts)
 
 
-def build_dataset(path, mode, tok, fast, dcfg):
+def build_dataset(path, mode, tok, fast, dcfg, place_box=False):
     """The sequences of one stage/variant of a dataset file (see data.SequenceDataset); dcfg = data_config(...)."""
     return data.SequenceDataset(data.load_dataset(path), tok, fast, mode=mode, img_next=dcfg["img_next"],
-                                actions=(mode != "stage3"), horizon=dcfg["horizon"], future=dcfg["future"])
+                                actions=(mode != "stage3"), horizon=dcfg["horizon"], future=dcfg["future"],
+                                place_box=place_box)
 
 
 def data_parts(tok, fast):

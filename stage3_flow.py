@@ -90,6 +90,9 @@ class Args(TrainArgs):
     box_placed: float = 0.0
     """the fraction of the --box-fresh scenes that are `long` ones with the first object already in the container,
     so that the readout learns to move on to the second (not measured in closed loop yet; 0: off)"""
+    place_box: bool = False
+    """with --box-head: the readout's second box is where the current target goes (the expert's slot in the
+    container, data.place_bboxes), not the container's box: in `long` it tells the free spot for the second object"""
     box_teacher: float = 0.5
     """with --box-head: the fraction of samples whose DiT reads the true boxes, each number moved by Gaussian noise
     of std --box-noise, instead of its readout's, so that it learns to trust boxes that are about right (0: off)"""
@@ -154,6 +157,8 @@ def main(argv=None):
     if args.box_head and args.oracle_boxes:
         raise SystemExit("--box-head reads the boxes off the VLM, --oracle-boxes gets the true ones: use one of them "
                          "(--oracle-boxes --no-box-head)")
+    if args.place_box and not args.box_head:
+        raise SystemExit("--place-box changes what the box readout reads: it needs --box-head")
     if not 0 <= args.box_teacher <= 1:
         raise SystemExit(f"--box-teacher {args.box_teacher}: a fraction, in [0, 1]")
     warm = args.resume or args.init_stage == "stage3"      # the VLM and the DiT both come from a Stage III run
@@ -165,7 +170,7 @@ def main(argv=None):
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
         state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
-        box_head=args.box_head)
+        box_head=args.box_head, place_box=args.place_box)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
         dit.load_state_dict(ck["dit"])
@@ -176,7 +181,7 @@ def main(argv=None):
     if args.box_fresh and mode != "stage3":     # the ablation variants without a curriculum
         print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")
         args = replace(args, box_fresh=0)
-    dataset = build_dataset(args.data, mode, tok, fast, dcfg)
+    dataset = build_dataset(args.data, mode, tok, fast, dcfg, place_box=dit_cfg.place_box)
     start = ck["step"] if args.resume else 0
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
     if args.freeze_vlm:
@@ -193,8 +198,8 @@ def main(argv=None):
         if args.qa_batch and not args.freeze_vlm else None
 
     # --box-fresh draws its scenes from the same seed block as --qa-batch (the same layouts, other grippers)
-    fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True) \
-        if args.box_fresh else None
+    fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True,
+                                    place_box=dit_cfg.place_box) if args.box_fresh else None
     if fresh is not None and (args.steps - start) * max(1, args.box_fresh // world_size()) > data.QA_BLOCK:
         raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
                          f"block of seeds holds ({data.QA_BLOCK} per process): fewer of them, or more processes")

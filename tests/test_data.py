@@ -522,3 +522,29 @@ def test_random_shift_moves_each_image_by_at_most_k_pixels_and_keeps_its_content
         assert found, f"image {b} is not a crop of its padded original"
         offsets.append(found[0])
     assert len(set(offsets)) > 1 and any(o != (3, 3) for o in offsets)
+
+
+def test_place_boxes_of_a_dataset_say_where_each_target_is_released(single, long):
+    """data.place_bboxes: per step, where the current target goes. At the release it lies there (its box within
+    1-2 px); in `long` the two targets' places differ, and the container's own box is farther off."""
+    merged = data.merge_datasets([single, long])
+    place = data.place_bboxes(merged)
+    centre = lambda b: (b[:, :2] + b[:, 2:]) / 2
+    release = merged["phases"] == "open"
+    k = merged["segment_target"][release]
+    held = merged["object_bboxes"][release][np.arange(len(k)), k]
+    err = np.linalg.norm(centre(place[release]) - centre(held), axis=1)
+    assert err.max() < 0.04 and err.mean() < 0.02
+    second = k == 1
+    assert second.any()
+    off = np.linalg.norm(centre(merged["container_bbox"][release]) - centre(held), axis=1)
+    assert off[second].mean() > 2 * err[second].mean()
+    tok, fast = data.build_tokenizers(merged)
+    ds = data.SequenceDataset(merged, tok, fast, mode="stage3", place_box=True)
+    plain = data.SequenceDataset(merged, tok, fast, mode="stage3")
+    i = int(np.flatnonzero(release & (merged["segment_target"] == 1))[0])
+    j = int(np.flatnonzero(ds.index == i)[0])
+    assert np.allclose(ds[j]["boxes"][1], place[i]) and np.allclose(ds[j]["boxes"][0], plain[j]["boxes"][0])
+    g = data.GroundingQuestions(tok, seed=0, task=True, place_box=True)
+    s = g.task_samples(1, data.stage3_tail(tok), placed=1.0)[0]
+    assert np.allclose(s["boxes"][1], g.envs["long"].place_bbox(1), atol=1e-6)

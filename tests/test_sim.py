@@ -363,3 +363,27 @@ def test_registered_with_gymnasium():
         assert env.observation_space.contains(obs) and len(info["task"].targets) == n_targets
         obs, *_ = env.step(env.action_space.sample())
         env.close()
+
+
+def test_place_bbox_is_where_the_expert_puts_each_target(long_env):
+    """place_bbox(i): the box of target i put down at the expert's slot. After a `long` expert episode each placed
+    target lies there (1-2 px off: the expert's jitter and the object's height), the two slots lie apart, and the
+    second one is opposite the first target's resting place, not a fixed spot."""
+    centre = lambda b: (np.asarray(b[:2]) + b[2:]) / 2
+    obs, info = long_env.reset(seed=3)
+    expert = sim.ScriptedExpert(long_env, seed=3)
+    for _ in range(long_env.max_steps):
+        obs, _, terminated, truncated, info = long_env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert info["success"]
+    task = long_env.task
+    place = [long_env.place_bbox(i) for i in range(2)]
+    for i, name in enumerate(task.targets):
+        assert np.linalg.norm(centre(place[i]) - centre(long_env.bbox(name))) < 0.03
+    assert np.linalg.norm(centre(place[0]) - centre(place[1])) > 0.06
+    c = long_env.body_pos(task.container)
+    long_env.place(task.targets[0], [c[0] + 0.03, c[1], c[2] + sim.PLACE_Z])    # the first one moved aside
+    sim.mujoco.mj_forward(long_env.model, long_env.data)
+    moved = long_env.place_bbox(1)
+    assert centre(moved)[0] < centre(long_env.bbox(task.targets[0]))[0] - 0.05  # the free spot moved with it

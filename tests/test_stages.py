@@ -237,6 +237,19 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
     seen["boxes"].clear()
     stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--steps", "2", "--no-box-head"])
     assert all(fed is None for _, fed in seen["boxes"]) and len(seen["batches"][-1]["boxes"]) == 8   # both off
+    # --place-box: the readout's second box is where the target goes, in the labels and in the checkpoint
+    import data
+    import eval as E
+    from diagnostics import readout_at_start
+    stage3_flow.main(base + ["--out", str(tmp_path / "pl"), "--steps", "2", "--place-box", "--box-fresh", "0"])
+    place = torch.as_tensor(data.place_bboxes(data.load_dataset(sim_dataset)))
+    for row in seen["batches"][-1]["boxes"][:, 1]:
+        assert (place - row).abs().max(1).values.min() < 1e-6            # every label is one of the place boxes
+    ck = load_checkpoint(str(tmp_path / "pl" / "ckpt.pt"), "stage3")
+    assert ck["dit_config"]["place_box"]
+    assert set(readout_at_start(E.Policy(ck), episodes=1, seed_start=0)) == {"target", "place"}
+    with pytest.raises(SystemExit, match="needs --box-head"):
+        stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--place-box", "--no-box-head"])
 
 
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
