@@ -484,8 +484,9 @@ class GroundingQuestions:
 
 def place_bboxes(d):
     """Per step of a loaded dataset, the box of where its current target (segment_target) goes: the scripted expert's
-    slot in the container (sim.slot_offset, without its jitter), as big as the target's box (sim.slot_bbox). In `long`
-    the second target's slot lies opposite wherever the first came to rest, so only the image tells it."""
+    slot in the container (sim.slot_offset, without its jitter), as big as the target's box
+    (sim.PickPlaceEnv.slot_bbox). In `long` the second target's slot lies opposite wherever the first came to rest,
+    so only the image tells it."""
     k, c = d["segment_target"], d["container_pos"].astype(np.float64)
     single = np.isnan(d["object_pos"][:, -1, 0])
     first = d["object_pos"][:, 0, :2] - c[:, :2]
