@@ -430,11 +430,10 @@ class GroundingQuestions:
         _, info = env.reset(seed=self.next_seed)
         self.next_seed += 1
         task = info["task"]
-        if placed:           # ScriptedExpert._slot of the first target: 3.2 cm before the container's centre
+        if placed:           # the first target's slot (sim.slot_offset), a little off, as the expert leaves it
             c, kind = env.body_pos(task.container), task.kind(task.container)
-            dx, dy = self.rng.uniform(-0.008, 0.008, 2)
-            env.place(task.targets[0], [c[0] + dx, c[1] - 0.032 + dy, c[2] + sim.BASE_TOP[kind] + sim.HALF],
-                      self.rng.uniform(0, np.pi))
+            x, y = c[:2] + sim.slot_offset(2, 0, np.zeros(2)) + self.rng.uniform(-0.008, 0.008, 2)
+            env.place(task.targets[0], [x, y, c[2] + sim.BASE_TOP[kind] + sim.HALF], self.rng.uniform(0, np.pi))
         env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
         sim.mujoco.mj_forward(env.model, env.data)
         image = env.render()

@@ -137,7 +137,7 @@ def readout_at_start(policy, suite="single", episodes=100, seed_start=data.EVAL_
     the two says how much of the readout is memorised. Returns {"target": box_scores, "container": box_scores}, or
     "place" (against env.place_bbox of the first target) for "container" when the readout reads that (--place-box)."""
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-    second = "place" if getattr(policy.dit, "cfg", None) and policy.dit.cfg.place_box else "container"
+    second = "place" if policy.dit is not None and policy.dit.cfg.place_box else "container"
     pairs = {"target": [], second: []}
     for i in range(episodes):
         obs, info = env.reset(seed=seed_start + i)

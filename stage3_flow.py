@@ -89,7 +89,8 @@ class Args(TrainArgs):
     the demonstrations' (not in the paper; 0: off)"""
     box_placed: float = 0.0
     """the fraction of the --box-fresh scenes that are `long` ones with the first object already in the container,
-    so that the readout learns to move on to the second (not measured in closed loop yet; 0: off)"""
+    so that the readout learns to move on to the second (0: off; 0.5 with --place-box: long 39% against 18, README,
+    eleventh round)"""
     place_box: bool = False
     """with --box-head: the readout's second box is where the current target goes (the expert's slot in the
     container, data.place_bboxes), not the container's box: in `long` it tells the free spot for the second object"""
