@@ -87,13 +87,14 @@ class Args(TrainArgs):
     """with --box-head: this many fresh scenes per step (data.GroundingQuestions.task_samples, the gripper anywhere)
     also train the readout by L_box, in the same VLM pass, so that it learns where things are on more layouts than
     the demonstrations' (not in the paper; 0: off)"""
-    box_placed: float = 0.0
+    box_placed: float = 0.5
     """the fraction of the --box-fresh scenes that are `long` ones with the first object already in the container,
     so that the readout learns to move on to the second (0: off; 0.5 with --place-box: long 39% against 18, README,
     eleventh round)"""
-    place_box: bool = False
+    place_box: bool = True
     """with --box-head: the readout's second box is where the current target goes (the expert's slot in the
-    container, data.place_bboxes), not the container's box: in `long` it tells the free spot for the second object"""
+    container, data.place_bboxes), not the container's box: in `long` it tells the free spot for the second object
+    (--no-place-box: the container's box; off without a box readout)"""
     box_teacher: float = 0.5
     """with --box-head: the fraction of samples whose DiT reads the true boxes, each number moved by Gaussian noise
     of std --box-noise, instead of its readout's, so that it learns to trust boxes that are about right (0: off)"""
@@ -158,8 +159,6 @@ def main(argv=None):
     if args.box_head and args.oracle_boxes:
         raise SystemExit("--box-head reads the boxes off the VLM, --oracle-boxes gets the true ones: use one of them "
                          "(--oracle-boxes --no-box-head)")
-    if args.place_box and not args.box_head:
-        raise SystemExit("--place-box changes what the box readout reads: it needs --box-head")
     if not 0 <= args.box_teacher <= 1:
         raise SystemExit(f"--box-teacher {args.box_teacher}: a fraction, in [0, 1]")
     warm = args.resume or args.init_stage == "stage3"      # the VLM and the DiT both come from a Stage III run
@@ -171,13 +170,13 @@ def main(argv=None):
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
         state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
-        box_head=args.box_head, place_box=args.place_box)
+        box_head=args.box_head, place_box=args.place_box and args.box_head)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
         dit.load_state_dict(ck["dit"])
     mode = stage3_mode(source, dcfg)
     if (args.box_fresh or args.box_teacher) and dit.boxes is None:
-        print("stage3: no box readout (--no-box-head), so --box-fresh and --box-teacher are off")
+        print("stage3: no box readout (--no-box-head), so --box-fresh, --box-teacher and --place-box are off")
         args = replace(args, box_fresh=0, box_teacher=0.0)
     if args.box_fresh and mode != "stage3":     # the ablation variants without a curriculum
         print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")

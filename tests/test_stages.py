@@ -248,8 +248,11 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
     ck = load_checkpoint(str(tmp_path / "pl" / "ckpt.pt"), "stage3")
     assert ck["dit_config"]["place_box"]
     assert set(readout_at_start(E.Policy(ck), episodes=1, seed_start=0)) == {"target", "place"}
-    with pytest.raises(SystemExit, match="needs --box-head"):
-        stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--place-box", "--no-box-head"])
+    assert not load_checkpoint(str(tmp_path / "x" / "ckpt.pt"), "stage3")["dit_config"]["place_box"]   # off
+    stage3_flow.main(base + ["--out", str(tmp_path / "cb"), "--steps", "2", "--no-place-box", "--box-fresh", "0"])
+    cont = torch.as_tensor(data.load_dataset(sim_dataset)["container_bbox"])
+    for row in seen["batches"][-1]["boxes"][:, 1]:
+        assert (cont - row).abs().max(1).values.min() < 1e-6             # --no-place-box: the container's box
 
 
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
