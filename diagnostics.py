@@ -184,7 +184,8 @@ def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, s
             continue                       # the expert failed its first placement: nothing to ask
         read, read_place = read_boxes(policy, obs, info["instruction"])
         b1, b2 = env.bbox(task.targets[0]), env.bbox(task.targets[1])
-        place.append((read_place, env.place_bbox(1)))
+        if policy.dit.cfg.place_box:
+            place.append((read_place, env.place_bbox(1)))
         second.append((read, b2))
         first.append((read, b1))
         nearer.append(np.linalg.norm(centre(read) - centre(b1)) < np.linalg.norm(centre(read) - centre(b2)))

@@ -190,7 +190,7 @@ GRASP_TOL = sim.HOLD_DIST   # "reached": the end effector within 2.5 cm of the t
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
 MARKS = ("reached", "closed on it", "lifted", "success")   # rollout()'s marks ("closed on it": at the first try)
 LONG_MARKS = MARKS[:3] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[3:]   # the same, with two targets
-LONG_CAUSES = ("2nd first", "stacked", "off table")   # why a `long` episode fails (judged as rollout() says)
+LONG_CAUSES = ("2nd first", "stacked", "off table", "off table, once held")   # why a `long` episode fails (rollout())
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
 
@@ -209,16 +209,18 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the
     failures happen. With two targets (`long`) also 'placed' (the first one lay released in the container at some
     step) and 'reached 2nd' and 'lifted 2nd' (the same marks for the second target), in LONG_MARKS order, and then
-    three causes of failure (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target
+    the causes of failure (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target
     rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on the first: its centre
     STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area where objects are laid
-    out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away). A policy with
+    out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away), and of those 'off
+    table, once held' (that target had been in the fingers before: dropped or flung, not pushed). A policy with
     `oracle` set (a diagnostic DiT) gets the true boxes in obs["boxes"] (oracle_boxes)."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
     targets = env.task.targets
     rest_z = [env.body_pos(n)[2] for n in targets]
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
+    held = [False] * len(targets)
     closed_on = None                 # where the first close command found the hand: near the first target or not
     causes = dict.fromkeys(LONG_CAUSES, False)
     rng, frames = np.random.default_rng(seed), []
@@ -237,7 +239,10 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             p = env.body_pos(name)
             reached[i] = reached[i] or bool(np.linalg.norm(env.ee_pos() - p) < GRASP_TOL)
             lifted[i] = lifted[i] or bool(p[2] > rest_z[i] + LIFT_Z)
-            causes["off table"] |= bool(np.any(np.abs(p[:2]) > sim.TABLE_XY + 0.05))
+            off = bool(np.any(np.abs(p[:2]) > sim.TABLE_XY + 0.05))
+            causes["off table"] |= off
+            causes["off table, once held"] |= off and held[i]
+            held[i] = held[i] or (len(targets) > 1 and env.held(name))
         if len(targets) > 1:
             placed = placed or (env.in_container(targets[0]) and not env.held(targets[0]))
             causes["2nd first"] |= lifted[1] and not lifted[0]     # lifted marks never reset
@@ -258,14 +263,15 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
 def success_rate(policy, suite="single", episodes=100, split="train", perturb=None, seed_start=None,
                  holdout=HOLDOUT, log_every=0, max_steps=None):
     """Success over `episodes` evaluation seeds; {'rate', 'ci', 'n', 'k', 'families': {family: (k, n)},
-    'funnel': {mark: episodes}} (the marks of rollout(), counted)."""
+    'funnel': {mark: episodes} (the marks of rollout(), counted), 'failed': the seeds of the failed episodes}."""
     seed_start = data.EVAL_SEED_START if seed_start is None else seed_start
     assert seed_start >= data.EVAL_SEED_START, "evaluation seeds must not overlap the training seeds"
     env = sim.PickPlaceEnv(suite=suite, holdout=holdout, split=split, max_steps=max_steps)
-    wins, fams, funnel, t0 = 0, {}, {}, time.time()
+    wins, fams, funnel, failed, t0 = 0, {}, {}, [], time.time()
     for i in range(episodes):
         ok, _, _, task, marks = rollout(policy, env, seed_start + i, perturb)
         wins += ok
+        failed += [] if ok else [seed_start + i]
         k, n = fams.get(family(task), (0, 0))
         fams[family(task)] = (k + ok, n + 1)
         for m, v in marks.items():
@@ -275,7 +281,7 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
                   f"{(time.time() - t0) / (i + 1):.2f} s/episode", flush=True)
     env.close()
     return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams,
-            "funnel": funnel}
+            "funnel": funnel, "failed": failed}
 
 
 def collect_takeovers(ckpt, suite, episodes, out, seed=0):
@@ -455,10 +461,12 @@ def main_policies(runs):
             "no CoT at inference + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt", mode="nocot")}
 
 
-def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps=None):
+def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps=None, split="train"):
+    """Every `every`-th frame of the episode of each seed (the same task as success_rate gives that seed), a row
+    each, into the PNG at path; returns a caption per row."""
     rows, captions = [], []
     for seed, suite in zip(seeds, suites):
-        env = sim.PickPlaceEnv(suite=suite, max_steps=max_steps)
+        env = sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split, max_steps=max_steps)
         ok, steps, frames, task, _ = rollout(policy, env, seed, frames_every=every)
         env.close()
         rows.append(frames[:max_frames])
@@ -574,8 +582,10 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[3:])) for k in two]),
                 "", "Why they fail, episodes in which each happened at some step (`eval.rollout`): the second target "
                 "lifted before the first; the second lying on the first, released; a target pushed or rolled more "
-                "than 5 cm out of the area where objects are laid out.", "",
-                md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st", "a target off the table"],
+                "than 5 cm out of the area where objects are laid out; of those, one that had been in the fingers "
+                "before (dropped or flung, not pushed).", "",
+                md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st", "a target off the table",
+                          "off the table, once held"],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_CAUSES)) for k in two]),
                 ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
@@ -695,6 +705,9 @@ class Args:
     --noise-scale 1)"""
     perturb: str = "clean"
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
+    failures: str = ""
+    """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
+    they fail, not only at the numbers)"""
     latency: bool = False
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50
@@ -788,6 +801,12 @@ def main(argv=None):
     print("  where it fails: " + ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()))
     for f, (k, n) in sorted(r["families"].items()):
         print(f"  {f}: {k}/{n}")
+    if args.failures and r["failed"] and args.perturb == "clean":
+        seeds = r["failed"][:6]
+        captions = rollout_strip(policy, args.failures, seeds, [args.suite] * len(seeds), every=4, max_frames=40,
+                                 split=args.split)
+        print(f"wrote {args.failures}, every 4th frame of the first {len(seeds)} failed episodes, top to bottom:")
+        print("\n".join(f"  {c}" for c in captions))
     return r
 
 

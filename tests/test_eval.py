@@ -175,6 +175,19 @@ def test_funnel_marks_where_an_episode_fails():
     env.close()
 
 
+def test_failed_episodes_are_listed_and_their_strip_replays_the_same_tasks(tmp_path):
+    res = ev.success_rate(_CloseAtOnce(), "single", episodes=2, max_steps=8)
+    assert res["failed"] == [ev.data.EVAL_SEED_START, ev.data.EVAL_SEED_START + 1]
+    caps = ev.rollout_strip(_CloseAtOnce(), str(tmp_path / "f.png"), res["failed"], ["single"] * 2, max_steps=8)
+    import sim
+    env = sim.PickPlaceEnv("single", holdout=ev.HOLDOUT)       # the tasks success_rate gave those seeds
+    for seed, cap in zip(res["failed"], caps):
+        assert f'"{env.reset(seed=seed)[1]["instruction"]}" -> failure' in cap
+    w, h = struct.unpack(">II", (tmp_path / "f.png").read_bytes()[16:24])
+    assert h == 2 * (64 * 2 + 2)                                  # a row per failed episode
+    env.close()
+
+
 class _CloseFirstThenExpert(_ExpertPolicy):
     """Closes the fingers once where it starts (a grasp aimed at nothing), then does what the expert does."""
     def reset(self, instruction):
@@ -219,6 +232,17 @@ class _SecondFirst(_ExpertPolicy):
             task.targets = named
 
 
+class _FlingsFirst(_ExpertPolicy):
+    """The expert, until its first target has been in the fingers for a step; then that target is thrown off the
+    table."""
+    def act(self, obs):
+        import sim
+        first = self.env.task.targets[0]
+        if self.env.held(first):
+            self.env.place(first, np.array([sim.TABLE_XY[0] + 0.1, 0, 0.03]))
+        return self.expert.act(obs)
+
+
 class _Teleports:
     """Puts the targets where `where` says at its first step (index -> xyz given the container's position), then holds
     still, open."""
@@ -253,7 +277,10 @@ def test_long_failure_causes_are_told_apart():
     assert ok and not any(marks[c] for c in ev.LONG_CAUSES), marks
     off_table = {1: lambda c: np.array([sim.TABLE_XY[0] + 0.1, 0, 0.03])}
     _, _, _, _, marks = ev.rollout(_Teleports(env, off_table), env, seed)
-    assert marks["off table"] and not marks["stacked"] and not marks["2nd first"], marks
+    assert marks["off table"] and not marks["off table, once held"], marks      # never in the fingers: pushed
+    assert not marks["stacked"] and not marks["2nd first"], marks
+    _, _, _, _, marks = ev.rollout(_FlingsFirst(env), env, seed)
+    assert marks["off table"] and marks["off table, once held"] and not marks["success"], marks
     env.close()
 
 
