@@ -155,7 +155,8 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     out = str(tmp_path / "boxes")
     stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
                       "--steps", "40", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
-                      "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3", "--box-head"])
+                      "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3", "--box-head", "--no-place-box",
+                      "--box-placed", "0"])        # the container's box (the place box: the box-teacher test below)
     first, last = first_last(metrics(out), "L_box", n=1)
     assert last < 0.7 * first, (first, last)
     ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
