@@ -461,13 +461,13 @@ def main_policies(runs):
             "no CoT at inference + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt", mode="nocot")}
 
 
-def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps=None, split="train"):
+def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps=None, split="train", perturb=None):
     """Every `every`-th frame of the episode of each seed (the same task as success_rate gives that seed), a row
-    each, into the PNG at path; returns a caption per row."""
+    each, into the PNG at path (the frames as the policy saw them, perturbed or not); returns a caption per row."""
     rows, captions = [], []
     for seed, suite in zip(seeds, suites):
         env = sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split, max_steps=max_steps)
-        ok, steps, frames, task, _ = rollout(policy, env, seed, frames_every=every)
+        ok, steps, frames, task, _ = rollout(policy, env, seed, perturb, frames_every=every)
         env.close()
         rows.append(frames[:max_frames])
         captions.append(f"{suite}, seed {seed}: \"{task.instruction}\" -> {'success' if ok else 'failure'} "
@@ -801,10 +801,10 @@ def main(argv=None):
     print("  where it fails: " + ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()))
     for f, (k, n) in sorted(r["families"].items()):
         print(f"  {f}: {k}/{n}")
-    if args.failures and r["failed"] and args.perturb == "clean":
+    if args.failures and r["failed"]:
         seeds = r["failed"][:6]
         captions = rollout_strip(policy, args.failures, seeds, [args.suite] * len(seeds), every=4, max_frames=40,
-                                 split=args.split)
+                                 split=args.split, perturb=perturb[args.perturb])
         print(f"wrote {args.failures}, every 4th frame of the first {len(seeds)} failed episodes, top to bottom:")
         print("\n".join(f"  {c}" for c in captions))
     return r
