@@ -242,13 +242,13 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             off = bool(np.any(np.abs(p[:2]) > sim.TABLE_XY + 0.05))
             causes["off table"] |= off
             causes["off table, once held"] |= off and held[i]
-            held[i] = held[i] or (len(targets) > 1 and env.held(name))
         if len(targets) > 1:
-            placed = placed or (env.in_container(targets[0]) and not env.held(targets[0]))
+            grip = [env.held(n) for n in targets]          # in the fingers now
+            held = [h or g for h, g in zip(held, grip)]
+            placed = placed or (env.in_container(targets[0]) and not grip[0])
             causes["2nd first"] |= lifted[1] and not lifted[0]     # lifted marks never reset
             d = env.body_pos(targets[1]) - env.body_pos(targets[0])
-            causes["stacked"] |= bool(d[2] > STACK_DZ and np.linalg.norm(d[:2]) < STACK_DXY
-                                      and not env.held(targets[1]))
+            causes["stacked"] |= bool(d[2] > STACK_DZ and np.linalg.norm(d[:2]) < STACK_DXY and not grip[1])
         if terminated or truncated:
             break
     marks = {"reached": reached[0], "closed on it": bool(closed_on), "lifted": lifted[0]}
@@ -271,7 +271,8 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
     for i in range(episodes):
         ok, _, _, task, marks = rollout(policy, env, seed_start + i, perturb)
         wins += ok
-        failed += [] if ok else [seed_start + i]
+        if not ok:
+            failed.append(seed_start + i)
         k, n = fams.get(family(task), (0, 0))
         fams[family(task)] = (k + ok, n + 1)
         for m, v in marks.items():
@@ -707,7 +708,7 @@ class Args:
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
     failures: str = ""
     """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
-    they fail, not only at the numbers)"""
+    they fail, not only at the numbers; the episodes are replayed, which gives the same ones at --noise-scale 0)"""
     latency: bool = False
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50
