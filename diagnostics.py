@@ -195,6 +195,68 @@ def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, s
     return {**out, "place": box_scores(place)} if policy.dit.cfg.place_box else out
 
 
+class ReleaseWatch:
+    """Wraps a policy (anything with reset(instruction) and act(obs)) for eval.rollout in `long` and records every
+    release of a target: it was in the fingers before the last action, which opened them, and is not now. Each
+    release gives the target's distance in x, y from its slot (sim.slot_offset, from where the first target rests
+    then), how high above its resting height it is let go ('drop'), and the hand's speed then (metres per step, over
+    the last two steps). Other attributes are the wrapped policy's, so that rollout hands it what it needs."""
+
+    def __init__(self, policy, env):
+        self.policy, self.env, self.releases = policy, env, []
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def reset(self, instruction):
+        self.policy.reset(instruction)
+        self.held, self.opened, self.ee = None, False, [self.env.ee_pos()] * 2
+
+    def act(self, obs):
+        env, targets = self.env, self.env.task.targets
+        held = [env.held(n) for n in targets]
+        self.ee.append(env.ee_pos())
+        c = env.body_pos(env.task.container)
+        for i, (was, now) in enumerate(zip(self.held or held, held)):
+            if was and not now and self.opened:
+                p = env.body_pos(targets[i])
+                slot = c[:2] + sim.slot_offset(len(targets), i, env.body_pos(targets[0])[:2] - c[:2])
+                rest = c[2] + sim.BASE_TOP[env.task.kind(env.task.container)] + sim.HALF
+                self.releases.append({"target": i, "slot_err": float(np.linalg.norm(p[:2] - slot)),
+                                      "drop": float(p[2] - rest),
+                                      "speed": float(np.linalg.norm(self.ee[-1] - self.ee[-3]) / 2)})
+        a = self.policy.act(obs)
+        self.held, self.opened = held, bool(a[3] <= 0)
+        return a
+
+
+def release_scores(releases):
+    """Per target index: n, the median slot error, drop and hand speed, and the shares within 1 cm of the slot,
+    dropped from more than 3.5 cm (the expert: a median 1.9), and let go with the hand moving faster than 5 mm a step."""
+    out = {}
+    for i in sorted({r["target"] for r in releases}):
+        r = {k: np.array([x[k] for x in releases if x["target"] == i]) for k in ("slot_err", "drop", "speed")}
+        out[i] = {"n": len(r["drop"]), "slot_err": float(np.median(r["slot_err"])),
+                  "within_1cm": float(np.mean(r["slot_err"] < 0.01)), "drop": float(np.median(r["drop"])),
+                  "dropped_3.5cm": float(np.mean(r["drop"] > 0.035)), "speed": float(np.median(r["speed"])),
+                  "moving": float(np.mean(r["speed"] > 0.005))}
+    return out
+
+
+class ExpertPolicy:
+    """The scripted expert as a policy (reset, act), for comparison with a trained one (eval.py --ckpt expert)."""
+
+    def __init__(self, env):
+        self.env, self.seed = env, 0
+
+    def reset(self, instruction):
+        self.expert = sim.ScriptedExpert(self.env, seed=self.seed)
+        self.seed += 1
+
+    def act(self, obs):
+        return self.expert.act(obs)
+
+
 @torch.no_grad()
 def subtask_at_start(policy, suite="long", episodes=100, split="train"):
     """Does the CoT start with the right object? On `episodes` evaluation seeds at t = 0, decode the explicit CoT

@@ -27,9 +27,9 @@ import torch
 
 import data
 import sim
-from diagnostics import (action_reliance, attention_png, bbox_at_start, bbox_attention, bench_model, collect_latents,
-                         effective_rank, frame_strip, latent_figure, readout_after_first, readout_at_start,
-                         subtask_at_start, write_png)
+from diagnostics import (ExpertPolicy, ReleaseWatch, action_reliance, attention_png, bbox_at_start, bbox_attention,
+                         bench_model, collect_latents, effective_rank, frame_strip, latent_figure, readout_after_first,
+                         readout_at_start, release_scores, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -63,7 +63,7 @@ class Policy:
     Acts with the first `exec_horizon` actions of each chunk, then queries again (receding horizon)."""
 
     def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0, noise_scale=NOISE_SCALE,
-                 flow_steps=FLOW_STEPS):
+                 flow_steps=FLOW_STEPS, true_boxes=False, unstick=0.0, ensemble=0.0):
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         self.stage, self.dcfg = ck["stage"], ck["data_config"]
         self.model = build_model(ck).to(device).eval()
@@ -89,9 +89,15 @@ class Policy:
         self.queue, self.prompt = [], None
         # a diagnostic DiT (stage3_flow.py --oracle-boxes) reads the true boxes, which rollout() puts in obs["boxes"]
         self.oracle = self.dit is not None and reads_boxes(self.dit)
+        # true_boxes (a diagnostic): a box-head DiT reads the true boxes instead of its readout's, which measures
+        # what a perfect readout would give this policy
+        if true_boxes and (self.dit is None or self.dit.boxes is None):
+            raise ValueError("true_boxes replaces a box readout: this checkpoint has none (a Stage III --box-head one)")
+        self.true_boxes = true_boxes
+        self.unstick, self.last_state, self.ensemble = unstick, None, ensemble
 
     def reset(self, instruction):
-        self.prompt, self.queue = data.prompt_ids(self.tok, instruction), []
+        self.prompt, self.queue, self.last_state = data.prompt_ids(self.tok, instruction), [], None
 
     def query(self, obs):
         """One call of model.generate on this observation: its whole output dict."""
@@ -103,9 +109,22 @@ class Policy:
                                  "diagnostic): evaluate it with eval.rollout, which puts them in obs['boxes']")
             state = dit_state({"state": state, "boxes": torch.as_tensor(obs["boxes"], dtype=torch.float32)[None]},
                               self.dit)
+        noise_scale, flow_steps = self.noise_scale, self.flow_steps
+        if self.unstick and self.dit is not None:
+            # the mean chunk is deterministic: a hand that is back where it was at the last query (within `unstick`
+            # metres, the fingers too) would do the same again forever; sample this chunk instead (the paper's sampler)
+            s = np.asarray(obs["state"], np.float64)
+            if self.last_state is not None and np.abs(s - self.last_state).max() < self.unstick:
+                noise_scale, flow_steps = 1.0, 4
+            self.last_state = s
+        boxes = None
+        if self.true_boxes:
+            if "boxes" not in obs:
+                raise ValueError("true_boxes: evaluate with eval.rollout, which puts the true boxes in obs['boxes']")
+            boxes = torch.as_tensor(obs["boxes"], dtype=torch.float32).reshape(1, 8).to(self.device)
         return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
-                        noise_scale=self.noise_scale, flow_steps=self.flow_steps)
+                        noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes)
 
     def chunk(self, obs):
         """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
@@ -119,6 +138,13 @@ class Policy:
         return np.clip(self.fast.unnormalize(a), -1, 1), out["cot"]
 
     def act(self, obs):
+        if self.ensemble:       # ACT's temporal ensembling: a chunk every step, the overlapping predictions averaged
+            chunk, _ = self.chunk(obs)
+            self.queue = [c[1:] for c in self.queue if len(c) > 1] + [chunk]
+            pred = np.stack([c[0] for c in self.queue[::-1]])              # newest first
+            w = np.exp(-self.ensemble * np.arange(len(pred)))
+            a = (w[:, None] * pred).sum(0) / w.sum()
+            return a.astype(np.float32)
         if not self.queue:
             chunk, _ = self.chunk(obs)
             self.queue = list(chunk[:self.exec_horizon])
@@ -190,16 +216,19 @@ GRASP_TOL = sim.HOLD_DIST   # "reached": the end effector within 2.5 cm of the t
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
 MARKS = ("reached", "closed on it", "lifted", "success")   # rollout()'s marks ("closed on it": at the first try)
 LONG_MARKS = MARKS[:3] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[3:]   # the same, with two targets
-LONG_CAUSES = ("2nd first", "stacked", "off table", "off table, once held")   # why a `long` episode fails (rollout())
+LONG_CAUSES = ("2nd first", "stacked", "off table", "off table, once held", "idle hand")   # why `long` fails (rollout())
+IDLE_STEPS, IDLE_RANGE = 40, 0.02   # "idle hand": over the last 40 steps of a failed episode the hand stayed in 2 cm
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
 
-def oracle_boxes(env):
+def oracle_boxes(env, place=False):
     """The true (2, 4) boxes of the current target (the first one not yet released in the container) and of the
-    container, for a policy whose DiT reads them (stage3_flow.py --oracle-boxes, a diagnostic)."""
+    container, for a policy whose DiT reads them (stage3_flow.py --oracle-boxes, a diagnostic). place: the second
+    box is where the current target goes (env.place_bbox), as a --place-box readout reads it."""
     task = env.task
-    current = next((n for n in task.targets if not env.in_container(n) or env.held(n)), task.targets[-1])
-    return np.array([env.bbox(current), env.bbox(task.container)], np.float32)
+    i = next((i for i, n in enumerate(task.targets) if not env.in_container(n) or env.held(n)), len(task.targets) - 1)
+    second = env.place_bbox(i) if place else env.bbox(task.container)
+    return np.array([env.bbox(task.targets[i]), second], np.float32)
 
 
 def rollout(policy, env, seed, perturb=None, frames_every=0):
@@ -213,8 +242,11 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on the first: its centre
     STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area where objects are laid
     out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away), and of those 'off
-    table, once held' (that target had been in the fingers before: dropped or flung, not pushed). A policy with
-    `oracle` set (a diagnostic DiT) gets the true boxes in obs["boxes"] (oracle_boxes)."""
+    table, once held' (that target had been in the fingers before: dropped or flung, not pushed); 'idle hand' is
+    marked at the end of a failed episode whose hand stayed within IDLE_RANGE in every axis over its last IDLE_STEPS
+    steps (standing still, or going round the same few positions: a deterministic policy that sees the same
+    observation again repeats itself). A policy with
+    `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in obs["boxes"] (oracle_boxes)."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
     targets = env.task.targets
@@ -222,6 +254,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
     held = [False] * len(targets)
     closed_on = None                 # where the first close command found the hand: near the first target or not
+    hand = []                        # the end effector's positions, for 'idle hand'
     causes = dict.fromkeys(LONG_CAUSES, False)
     rng, frames = np.random.default_rng(seed), []
     for t in range(env.max_steps):
@@ -231,10 +264,13 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             frames.append(obs["image"])
         if getattr(policy, "oracle", False):
             obs = {**obs, "boxes": oracle_boxes(env)}
+        elif getattr(policy, "true_boxes", False):
+            obs = {**obs, "boxes": oracle_boxes(env, place=policy.dit.cfg.place_box)}
         action = policy.act(obs)
         if closed_on is None and action[3] > 0:
             closed_on = bool(np.linalg.norm(env.ee_pos() - env.body_pos(targets[0])) < GRASP_TOL)
         obs, _, terminated, truncated, info = env.step(action)
+        hand.append(env.ee_pos())
         for i, name in enumerate(targets):
             p = env.body_pos(name)
             reached[i] = reached[i] or bool(np.linalg.norm(env.ee_pos() - p) < GRASP_TOL)
@@ -256,6 +292,9 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}
     marks["success"] = bool(info["success"])
     if len(targets) > 1:
+        last = np.array(hand[-IDLE_STEPS:])
+        causes["idle hand"] = not info["success"] and len(last) == IDLE_STEPS and \
+            bool(np.all(last.max(0) - last.min(0) < IDLE_RANGE))
         marks |= causes
     return info["success"], t + 1, frames, info["task"], marks
 
@@ -283,6 +322,18 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
     env.close()
     return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams,
             "funnel": funnel, "failed": failed}
+
+
+def placements(policy, episodes=100, seed_start=None, split="train"):
+    """`long`: how the policy lets its targets go (diagnostics.ReleaseWatch: slot error, drop height, hand speed), on
+    `episodes` evaluation seeds; policy "expert": the scripted expert. {'k': successes, 'n', 'releases':
+    release_scores per target index}."""
+    seed_start = data.EVAL_SEED_START if seed_start is None else seed_start
+    env = sim.PickPlaceEnv(suite="long", holdout=HOLDOUT, split=split)
+    watch = ReleaseWatch(ExpertPolicy(env) if policy == "expert" else policy, env)
+    wins = sum(rollout(watch, env, seed_start + i)[0] for i in range(episodes))
+    env.close()
+    return {"k": wins, "n": episodes, "releases": release_scores(watch.releases)}
 
 
 def collect_takeovers(ckpt, suite, episodes, out, seed=0):
@@ -584,9 +635,9 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
                 "", "Why they fail, episodes in which each happened at some step (`eval.rollout`): the second target "
                 "lifted before the first; the second lying on the first, released; a target pushed or rolled more "
                 "than 5 cm out of the area where objects are laid out; of those, one that had been in the fingers "
-                "before (dropped or flung, not pushed).", "",
+                "before (dropped or flung, not pushed); the hand idle (within 2 cm) over the last 40 steps.", "",
                 md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st", "a target off the table",
-                          "off the table, once held"],
+                          "off the table, once held", "idle hand at the end"],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_CAUSES)) for k in two]),
                 ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
@@ -706,6 +757,16 @@ class Args:
     --noise-scale 1)"""
     perturb: str = "clean"
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
+    ensemble: float = 0.0
+    """temporal ensembling (ACT): query every step and act with the mean of all chunks' predictions for this step,
+    the one from k steps ago weighted exp(-ensemble * k) (0: off, execute --exec-horizon actions per chunk)"""
+    unstick: float = 0.0
+    """a DiT policy that finds its state within this many metres (and gripper opening) of where it was at its last
+    query samples that chunk (noise 1, 4 Euler steps) instead of taking the mean chunk, which would repeat itself
+    (0: off)"""
+    true_boxes: bool = False
+    """a diagnostic: a --box-head Stage III policy acts on the true boxes from the simulator instead of its readout's
+    (what a perfect readout would give it)"""
     failures: str = ""
     """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
     they fail, not only at the numbers; the episodes are replayed, which gives the same ones at --noise-scale 0)"""
@@ -724,6 +785,9 @@ class Args:
     BBox IoU and which target the t = 0 Subtask names"""
     data: str = "data/single.npz,data/long.npz"
     """dataset file(s) for --grounding's image reliance"""
+    placements: bool = False
+    """`long`: how --ckpt (or "expert", the scripted expert) lets its targets go, per target: the slot error, the drop
+    height and the hand's speed at each release (diagnostics.ReleaseWatch)"""
     takeover: str = ""
     """write recovery data to this .npz: the --ckpt policy drives --episodes training episodes of --suite (seeds from
     data.TAKEOVER_SEED_START) for a random number of steps, then the scripted expert takes over and finishes; only
@@ -783,6 +847,16 @@ def main(argv=None):
                 print(f"  and its place box (where the second object goes) has IoU {r['place']['iou']:.3f}, centre "
                       f"error {r['place']['centre_err']:.3f}")
         return res
+    if args.placements:
+        policy = "expert" if args.ckpt == "expert" else Policy(args.ckpt, true_boxes=args.true_boxes)
+        r = placements(policy, args.episodes, data.EVAL_SEED_START + args.seed, args.split)
+        print(f"{args.ckpt}{' (true boxes)' if args.true_boxes else ''} on long: {r['k']}/{r['n']} successes")
+        for i, v in r["releases"].items():
+            print(f"  target {i + 1}: {v['n']} releases; from its slot median {100 * v['slot_err']:.1f} cm, within 1 cm "
+                  f"{100 * v['within_1cm']:.0f}%; dropped from median {100 * v['drop']:.1f} cm, from > 3.5 cm "
+                  f"{100 * v['dropped_3.5cm']:.0f}%; hand speed median {1000 * v['speed']:.1f} mm/step, > 5 mm/step "
+                  f"{100 * v['moving']:.0f}%")
+        return r
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:
@@ -795,7 +869,8 @@ def main(argv=None):
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")
     policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon, noise_scale=args.noise_scale,
-                    flow_steps=args.flow_steps)
+                    flow_steps=args.flow_steps, true_boxes=args.true_boxes, unstick=args.unstick,
+                    ensemble=args.ensemble)
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")

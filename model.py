@@ -757,11 +757,12 @@ class ActionExpert(nn.Module):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
         return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes))
 
-    def sample(self, noise, state, cond, cond_pad, steps=None):
+    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None):
         """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
-        that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus."""
+        that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus.
+        boxes (B, 8): read by a box-head DiT instead of its readout's (a diagnostic: eval.py --true-boxes)."""
         steps = steps or self.cfg.flow_steps
-        ctx = self.context(state, cond, cond_pad)
+        ctx = self.context(state, cond, cond_pad, boxes)
         a, dt = noise, 1.0 / steps
         taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
         mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
@@ -847,7 +848,8 @@ class Generator:
 
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
-             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None):
+             max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
+             boxes=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
@@ -855,7 +857,8 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
-    the DiT's cfg.flow_steps); otherwise from greedy FAST decoding.
+    the DiT's cfg.flow_steps; `boxes` (1, 8), if given, replace a box-head DiT's readout); otherwise from greedy FAST
+    decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
     "cot_ids": the CoT's token ids as generated}.
     """
@@ -886,7 +889,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
-        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps)[0]
+        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, boxes=boxes)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

@@ -376,16 +376,25 @@ class PickPlaceEnv(gym.Env):
 HOLD_DIST = 0.025    # metres: a target farther than this from the end effector is not in the hand
 
 
+SLOT_FIRST = 0.032   # metres: the first target of `long` goes this far before the container's centre
+SLOT_APART = 0.064   # and the second at least this far from wherever the first came to rest (centres) ...
+SLOT_MAX = 0.032     # ... but never farther than this from the centre
+if os.environ.get("LARA_SLOTS"):   # an experiment (README, twelfth round): LARA_SLOTS=first,apart,max in metres
+    SLOT_FIRST, SLOT_APART, SLOT_MAX = (float(v) for v in os.environ["LARA_SLOTS"].split(","))
+
+
 def slot_offset(n_targets, index, first_rel):
-    """Where target `index` goes in the container, (x, y) from its centre: the centre (single), or two spots 6.4 cm
-    apart (long), the first 3.2 cm before the centre, the second opposite wherever the first came to rest (first_rel:
-    the first target's x, y from the container's centre; arrays of any leading shape)."""
+    """Where target `index` goes in the container, (x, y) from its centre: the centre (single), or two spots in
+    `long`, the first SLOT_FIRST before the centre, the second opposite wherever the first came to rest, SLOT_APART
+    from it (at least SLOT_FIRST, at most SLOT_MAX from the centre) (first_rel: the first target's x, y from the
+    container's centre; arrays of any leading shape)."""
     first_rel = np.asarray(first_rel, float)
     if n_targets == 1:
         return np.zeros_like(first_rel)
     if index == 0:
-        return np.broadcast_to([0.0, -0.032], first_rel.shape).copy()
-    return -0.032 * first_rel / (np.linalg.norm(first_rel, axis=-1, keepdims=True) + 1e-9)
+        return np.broadcast_to([0.0, -SLOT_FIRST], first_rel.shape).copy()
+    r = np.linalg.norm(first_rel, axis=-1, keepdims=True)
+    return -np.clip(SLOT_APART - r, SLOT_FIRST, SLOT_MAX) * first_rel / (r + 1e-9)
 
 
 class ScriptedExpert:

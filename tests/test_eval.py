@@ -217,7 +217,7 @@ def test_long_funnel_marks_the_second_target_apart():
     ok, _, _, _, marks = ev.rollout(_FirstOnly(env), env, ev.data.EVAL_SEED_START)
     assert not ok and marks == {"reached": True, "closed on it": True, "lifted": True, "placed": True,
                                 "reached 2nd": False, "lifted 2nd": False, "success": False,
-                                **dict.fromkeys(ev.LONG_CAUSES, False)}
+                                **dict.fromkeys(ev.LONG_CAUSES, False), "idle hand": True}   # it stays where it is
     env.close()
 
 
@@ -241,6 +241,16 @@ class _FlingsFirst(_ExpertPolicy):
         if self.env.held(first):
             self.env.place(first, np.array([sim.TABLE_XY[0] + 0.1, 0, 0.03]))
         return self.expert.act(obs)
+
+
+class _Circles:
+    """Moves the open hand round a circle 4 cm across, all episode long."""
+    def reset(self, instruction):
+        self.t = 0
+
+    def act(self, obs):
+        self.t += 1
+        return np.array([np.cos(self.t / 3), np.sin(self.t / 3), 0, -1.0], np.float32) * 0.3
 
 
 class _Teleports:
@@ -281,6 +291,9 @@ def test_long_failure_causes_are_told_apart():
     assert not marks["stacked"] and not marks["2nd first"], marks
     _, _, _, _, marks = ev.rollout(_FlingsFirst(env), env, seed)
     assert marks["off table"] and marks["off table, once held"] and not marks["success"], marks
+    assert marks["idle hand"], marks       # then the expert waits at the edge of its reach, over the lost target
+    _, _, _, _, marks = ev.rollout(_Circles(), env, seed)
+    assert not marks["success"] and not marks["idle hand"], marks              # a hand that keeps moving
     env.close()
 
 
@@ -312,3 +325,27 @@ def test_subtask_at_start_tells_which_target_the_cot_names():
     for which, expect in ((0, "first"), (1, "second"), ("mix", "other")):
         res = dg.subtask_at_start(_NamesTarget(which), "long", 6)
         assert res[expect] == 1.0 and res["n"] == 6, (which, res)
+
+
+class _OpensHigh(_ExpertPolicy):
+    """The expert, but it opens the fingers as soon as it starts to lower its target over the container."""
+    def act(self, obs):
+        a = self.expert.act(obs)
+        return np.array([0, 0, 0, -1.0], np.float32) if self.expert.phase == "lower" else a
+
+
+def test_release_watch_tells_a_placement_from_a_drop():
+    import sim
+    env = sim.PickPlaceEnv("long", holdout=ev.HOLDOUT)
+    watch = ev.ReleaseWatch(_ExpertPolicy(env), env)
+    ok, *_ = ev.rollout(watch, env, ev.data.EVAL_SEED_START)
+    r = ev.release_scores(watch.releases)
+    assert ok and set(r) == {0, 1} and all(v["n"] == 1 for v in r.values()), watch.releases
+    assert all(v["within_1cm"] == 1 and v["dropped_3.5cm"] == 0 and v["moving"] == 0 for v in r.values()), r
+    watch = ev.ReleaseWatch(_OpensHigh(env), env)
+    ev.rollout(watch, env, ev.data.EVAL_SEED_START)
+    first = ev.release_scores(watch.releases)[0]
+    assert first["dropped_3.5cm"] == 1 and first["drop"] > 0.05, watch.releases
+    res = ev.placements("expert", episodes=2)
+    assert res["k"] == 2 and res["releases"][1]["n"] == 2
+    env.close()

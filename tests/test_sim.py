@@ -387,3 +387,20 @@ def test_place_bbox_is_where_the_expert_puts_each_target(long_env):
     sim.mujoco.mj_forward(long_env.model, long_env.data)
     moved = long_env.place_bbox(1)
     assert centre(moved)[0] < centre(long_env.bbox(task.targets[0]))[0] - 0.05  # the free spot moved with it
+
+
+def test_second_slot_keeps_its_distance_from_where_the_first_came_to_rest(monkeypatch):
+    """slot_offset: the second target goes opposite the first, SLOT_APART from it, but between SLOT_FIRST and SLOT_MAX
+    from the centre. With the defaults (SLOT_MAX = SLOT_FIRST) it is always SLOT_FIRST from the centre."""
+    first = sim.slot_offset(2, 0, np.zeros(2))
+    assert np.allclose(first, [0, -sim.SLOT_FIRST])
+    for rel in ([0, -0.032], [0, -0.015], [0.01, 0.0]):
+        second = sim.slot_offset(2, 1, np.array(rel))
+        assert np.isclose(np.linalg.norm(second), sim.SLOT_FIRST) and np.dot(second, rel) < 0
+    monkeypatch.setattr(sim, "SLOT_FIRST", 0.036)
+    monkeypatch.setattr(sim, "SLOT_APART", 0.072)
+    monkeypatch.setattr(sim, "SLOT_MAX", 0.042)
+    near = np.array([0, -0.015])                 # the first came to rest nearer the centre than its slot
+    assert np.allclose(sim.slot_offset(2, 1, near), [0, 0.042])                     # as far away as allowed
+    assert np.allclose(sim.slot_offset(2, 1, np.array([0, -0.036])), [0, 0.036])   # 7.2 cm apart
+    assert np.allclose(sim.slot_offset(2, 1, np.array([[0, -0.05]] * 3)), [[0, 0.036]] * 3)   # never nearer

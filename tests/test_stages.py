@@ -180,8 +180,34 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     there, _ = policy.chunk(obs)
     assert not np.allclose(here, there)
     ok, steps, *_ = E.rollout(policy, env, 0)
-    env.close()
     assert steps == 6
+    # --true-boxes (a diagnostic): the same DiT acts on the boxes it is handed, not on its readout's
+    true = E.Policy(ck, true_boxes=True)
+    true.reset(info["instruction"])
+    with pytest.raises(ValueError, match="true boxes"):
+        true.chunk(obs)                                                    # only eval.rollout hands them over
+    boxes = E.oracle_boxes(env, place=ck["dit_config"]["place_box"])
+    given, _ = true.chunk({**obs, "boxes": boxes})
+    with torch.no_grad():
+        true.dit.boxes.mlp[-1].bias += 3.0                                 # its readout no longer matters
+    assert np.array_equal(given, true.chunk({**obs, "boxes": boxes})[0])
+    assert not np.allclose(given, true.chunk({**obs, "boxes": boxes[::-1].copy()})[0])
+    ok, steps, *_ = E.rollout(true, env, 0)
+    assert steps == 6
+    with pytest.raises(ValueError, match="box readout"):
+        E.Policy(os.path.join(stage2_run, "ckpt.pt"), true_boxes=True)
+    # --unstick: back at the state of its last query, the policy samples the chunk instead of repeating the mean one
+    for unstick, same in ((0.0, True), (0.003, False)):
+        p = E.Policy(ck, unstick=unstick)
+        p.reset(info["instruction"])
+        assert np.array_equal(p.chunk(obs)[0], p.chunk(obs)[0]) == same
+    # --ensemble: a chunk every step; the second action averages the two chunks' predictions for that step
+    chunks = []
+    ens = E.Policy(ck, ensemble=0.5)
+    ens.chunk = lambda o: (chunks.append(np.full((8, 4), len(chunks), np.float32) * 0.1) or chunks[-1], "")
+    ens.reset(info["instruction"])
+    assert np.allclose(ens.act(obs), 0.0) and np.allclose(ens.act(obs), 0.1 / (1 + np.exp(-0.5)))
+    env.close()
     from diagnostics import readout_after_first, readout_at_start
     with torch.no_grad():
         policy.dit.boxes.mlp[-1].bias -= 3.0
