@@ -12,6 +12,7 @@ and the parts of one action chunk on untrained weights. The commands are eval.py
     python eval.py --action-reliance --ckpt runs/stage3/ckpt.pt --data data/val.npz
     python eval.py --bench-model                                   # training steps, parts of one chunk, every mode
 """
+import collections
 import os
 import re
 import struct
@@ -210,21 +211,19 @@ class ReleaseWatch:
 
     def reset(self, instruction):
         self.policy.reset(instruction)
-        self.held, self.opened, self.ee = None, False, [self.env.ee_pos()] * 2
+        self.held, self.opened, self.ee = None, False, collections.deque([self.env.ee_pos()] * 3, maxlen=3)
 
     def act(self, obs):
-        env, targets = self.env, self.env.task.targets
-        held = [env.held(n) for n in targets]
+        env, task = self.env, self.env.task
+        held = [env.held(n) for n in task.targets]
         self.ee.append(env.ee_pos())
-        c = env.body_pos(env.task.container)
         for i, (was, now) in enumerate(zip(self.held or held, held)):
             if was and not now and self.opened:
-                p = env.body_pos(targets[i])
-                slot = c[:2] + sim.slot_offset(len(targets), i, env.body_pos(targets[0])[:2] - c[:2])
-                rest = c[2] + sim.BASE_TOP[env.task.kind(env.task.container)] + sim.HALF
-                self.releases.append({"target": i, "slot_err": float(np.linalg.norm(p[:2] - slot)),
+                p, c = env.body_pos(task.targets[i]), env.body_pos(task.container)
+                rest = c[2] + sim.BASE_TOP[task.kind(task.container)] + sim.HALF
+                self.releases.append({"target": i, "slot_err": float(np.linalg.norm(p[:2] - c[:2] - env.slot(i))),
                                       "drop": float(p[2] - rest),
-                                      "speed": float(np.linalg.norm(self.ee[-1] - self.ee[-3]) / 2)})
+                                      "speed": float(np.linalg.norm(self.ee[-1] - self.ee[0]) / 2)})
         a = self.policy.act(obs)
         self.held, self.opened = held, bool(a[3] <= 0)
         return a

@@ -13,6 +13,7 @@ diagnostics.py; this file runs them from its command line and in the pipeline.
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs
     python eval.py --bench-model           # training steps, the parts of one action chunk, every mode (untrained)
 """
+import collections
 import functools
 import json
 import math
@@ -254,7 +255,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
     held = [False] * len(targets)
     closed_on = None                 # where the first close command found the hand: near the first target or not
-    hand = []                        # the end effector's positions, for 'idle hand'
+    hand = collections.deque(maxlen=IDLE_STEPS)    # the end effector's last positions, for 'idle hand'
     causes = dict.fromkeys(LONG_CAUSES, False)
     rng, frames = np.random.default_rng(seed), []
     for t in range(env.max_steps):
@@ -273,7 +274,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         hand.append(env.ee_pos())
         for i, name in enumerate(targets):
             p = env.body_pos(name)
-            reached[i] = reached[i] or bool(np.linalg.norm(env.ee_pos() - p) < GRASP_TOL)
+            reached[i] = reached[i] or bool(np.linalg.norm(hand[-1] - p) < GRASP_TOL)
             lifted[i] = lifted[i] or bool(p[2] > rest_z[i] + LIFT_Z)
             off = bool(np.any(np.abs(p[:2]) > sim.TABLE_XY + 0.05))
             causes["off table"] |= off
@@ -292,7 +293,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}
     marks["success"] = bool(info["success"])
     if len(targets) > 1:
-        last = np.array(hand[-IDLE_STEPS:])
+        last = np.array(hand)
         causes["idle hand"] = not info["success"] and len(last) == IDLE_STEPS and \
             bool(np.all(last.max(0) - last.min(0) < IDLE_RANGE))
         marks |= causes

@@ -283,11 +283,16 @@ class PickPlaceEnv(gym.Env):
         centre, half = self.project(rest) / self.image_size, (np.asarray(box)[..., 2:] - np.asarray(box)[..., :2]) / 2
         return np.clip(np.concatenate([centre - half, centre + half], -1), 0, 1)
 
+    def slot(self, index):
+        """slot_offset of target `index` of the current task: (x, y) from the container's centre, where the scripted
+        expert puts it (without its jitter), given where the first target lies now."""
+        c = self.body_pos(self.task.container)
+        return slot_offset(len(self.task.targets), index, self.body_pos(self.task.targets[0])[:2] - c[:2])
+
     def place_bbox(self, index):
         """slot_bbox of target `index` of the current task, where the scripted expert puts it (without its jitter)."""
-        task, c = self.task, self.body_pos(self.task.container)
-        slot = slot_offset(len(task.targets), index, self.body_pos(task.targets[0])[:2] - c[:2])
-        return self.slot_bbox(c, slot, self.bbox(task.targets[index]))
+        task = self.task
+        return self.slot_bbox(self.body_pos(task.container), self.slot(index), self.bbox(task.targets[index]))
 
     # --- gymnasium API
     def reset(self, *, seed=None, options=None):
@@ -430,9 +435,8 @@ class ScriptedExpert:
                 and obj[2] < ee[2] < self.hover_z + 0.02:
             self.phase = "descend"
 
-    def _slot(self, cont):
-        first = self.env.body_pos(self.task.targets[0])[:2] - cont[:2]
-        return slot_offset(len(self.task.targets), self.target_index, first) + self.place_jitter
+    def _slot(self):
+        return self.env.slot(self.target_index) + self.place_jitter
 
     def act(self, obs=None):
         env = self.env
@@ -455,7 +459,7 @@ class ScriptedExpert:
         p, near = self.phase, lambda g, tol: bool(np.all(np.abs(g - ee) < tol))
         above_obj = np.append(obj[:2] + self.jitter, self.hover_z)
         offset = obj[:2] - ee[:2] if p in ("carry", "lower") else 0     # where in the fingers the object sits
-        over_cont = np.append(cont[:2] + self._slot(cont) - offset, self.carry_z)
+        over_cont = np.append(cont[:2] + self._slot() - offset, self.carry_z)
         if p in ("lift", "carry", "lower") and np.linalg.norm(obj - ee) > HOLD_DIST:   # it slipped out: start again
             self.phase, self.wait = "reach", 0
             return above_obj, False, False
