@@ -487,9 +487,9 @@ def place_bboxes(d):
     (sim.PickPlaceEnv.slot_bbox). In `long` the second target's slot lies opposite wherever the first came to rest,
     so only the image tells it."""
     k, c = d["segment_target"], d["container_pos"].astype(np.float64)
-    single = np.isnan(d["object_pos"][:, -1, 0])
+    single = np.isnan(d["object_pos"][:, -1, 0]) | (d["object_pos"].shape[1] == 1)    # padded, or a single-only file
     first = d["object_pos"][:, 0, :2] - c[:, :2]
-    slot = np.where(single[:, None], 0.0, np.where((k == 0)[:, None], sim.slot_offset(2, 0, first),
+    slot = np.where(single[:, None], sim.slot_offset(1, 0, first), np.where((k == 0)[:, None], sim.slot_offset(2, 0, first),
                                                    sim.slot_offset(2, 1, first)))
     env = sim.PickPlaceEnv()           # only for its camera, which never moves
     sim.mujoco.mj_forward(env.model, env.data)

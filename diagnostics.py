@@ -221,9 +221,13 @@ class ReleaseWatch:
             if was and not now and self.opened:
                 p, c = env.body_pos(task.targets[i]), env.body_pos(task.container)
                 rest = c[2] + sim.BASE_TOP[task.kind(task.container)] + sim.HALF
-                self.releases.append({"target": i, "slot_err": float(np.linalg.norm(p[:2] - c[:2] - env.slot(i))),
-                                      "drop": float(p[2] - rest),
-                                      "speed": float(np.linalg.norm(self.ee[-1] - self.ee[0]) / 2)})
+                r = {"target": i, "slot_err": float(np.linalg.norm(p[:2] - c[:2] - env.slot(i))),
+                     "drop": float(p[2] - rest), "speed": float(np.linalg.norm(self.ee[-1] - self.ee[0]) / 2)}
+                if i == 1:       # the room the first left: where it rests, and how far the second is let go from it
+                    first = env.body_pos(task.targets[0])
+                    r["first_r"] = float(np.linalg.norm(first[:2] - c[:2]))
+                    r["gap"] = float(np.linalg.norm(p[:2] - first[:2]))
+                self.releases.append(r)
         a = self.policy.act(obs)
         self.held, self.opened = held, bool(a[3] <= 0)
         return a
@@ -231,7 +235,10 @@ class ReleaseWatch:
 
 def release_scores(releases):
     """Per target index: n, the median slot error, drop and hand speed, and the shares within 1 cm of the slot,
-    dropped from more than 3.5 cm (the expert: a median 1.9), and let go with the hand moving faster than 5 mm a step."""
+    dropped from more than 3.5 cm (the expert: a median 1.9), and let go with the hand moving faster than 5 mm a step.
+    For the second target also the median distance of the first from the container's centre (first_r; its slot is
+    SLOT_FIRST out), the median distance between the two (gap), and the share let go nearer the first than an object
+    is wide (no_room: 5 cm, so on it or against it)."""
     out = {}
     for i in sorted({r["target"] for r in releases}):
         r = {k: np.array([x[k] for x in releases if x["target"] == i]) for k in ("slot_err", "drop", "speed")}
@@ -239,6 +246,10 @@ def release_scores(releases):
                   "within_1cm": float(np.mean(r["slot_err"] < 0.01)), "drop": float(np.median(r["drop"])),
                   "dropped_3.5cm": float(np.mean(r["drop"] > 0.035)), "speed": float(np.median(r["speed"])),
                   "moving": float(np.mean(r["speed"] > 0.005))}
+        gap = np.array([x["gap"] for x in releases if x["target"] == i and "gap" in x])
+        if len(gap):         # the second target: the first's distance from the centre, and the two targets' apart
+            out[i].update(first_r=float(np.median([x["first_r"] for x in releases if "first_r" in x])),
+                          gap=float(np.median(gap)), no_room=float(np.mean(gap < 2 * sim.HALF)))
     return out
 
 

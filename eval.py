@@ -857,6 +857,10 @@ def main(argv=None):
                   f"{100 * v['within_1cm']:.0f}%; dropped from median {100 * v['drop']:.1f} cm, from > 3.5 cm "
                   f"{100 * v['dropped_3.5cm']:.0f}%; hand speed median {1000 * v['speed']:.1f} mm/step, > 5 mm/step "
                   f"{100 * v['moving']:.0f}%")
+            if "gap" in v:
+                print(f"    the first lies a median {100 * v['first_r']:.1f} cm from the container's centre (its slot: "
+                      f"{100 * sim.SLOT_FIRST:.1f}); the second is let go a median {100 * v['gap']:.1f} cm from it, "
+                      f"nearer than an object is wide in {100 * v['no_room']:.0f}%")
         return r
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)

@@ -386,6 +386,9 @@ SLOT_APART = 0.064   # and the second at least this far from wherever the first 
 SLOT_MAX = 0.032     # ... but never farther than this from the centre
 if os.environ.get("LARA_SLOTS"):   # an experiment (README, twelfth round): LARA_SLOTS=first,apart,max in metres
     SLOT_FIRST, SLOT_APART, SLOT_MAX = (float(v) for v in os.environ["LARA_SLOTS"].split(","))
+SINGLE_AT_FIRST = os.environ.get("LARA_SINGLE_SPOT", "centre") == "first"
+"""`single`'s target goes to the container's centre (False), or to the spot of `long`'s first target (an experiment,
+LARA_SINGLE_SPOT=first: one spot for the first object in both suites, README, thirteenth round)"""
 
 
 def slot_offset(n_targets, index, first_rel):
@@ -394,9 +397,9 @@ def slot_offset(n_targets, index, first_rel):
     from it (at least SLOT_FIRST, at most SLOT_MAX from the centre) (first_rel: the first target's x, y from the
     container's centre; arrays of any leading shape)."""
     first_rel = np.asarray(first_rel, float)
-    if n_targets == 1:
+    if n_targets == 1 and not SINGLE_AT_FIRST:
         return np.zeros_like(first_rel)
-    if index == 0:
+    if index == 0:           # (single too, with SINGLE_AT_FIRST)
         return np.broadcast_to([0.0, -SLOT_FIRST], first_rel.shape).copy()
     r = np.linalg.norm(first_rel, axis=-1, keepdims=True)
     return -np.clip(SLOT_APART - r, SLOT_FIRST, SLOT_MAX) * first_rel / (r + 1e-9)

@@ -548,3 +548,19 @@ def test_place_boxes_of_a_dataset_say_where_each_target_is_released(single, long
     g = data.GroundingQuestions(tok, seed=0, task=True, place_box=True)
     s = g.task_samples(1, data.stage3_tail(tok), placed=1.0)[0]
     assert np.allclose(s["boxes"][1], g.envs["long"].place_bbox(1), atol=1e-6)
+
+
+def test_place_boxes_of_single_follow_the_single_spot(tmp_path, monkeypatch):
+    """With sim.SINGLE_AT_FIRST the `single` expert sets its target down at long's first spot, and place_bboxes says
+    so: at the release the target lies in its place box, which is not the container centre's box. A `single`-only
+    file (one target column, no padding) counts as `single` too."""
+    monkeypatch.setattr(sim, "SINGLE_AT_FIRST", True)
+    path = str(tmp_path / "single_spot.npz")
+    data.save_dataset(path, data.collect("single", 2, verbose=False), "single")
+    d = data.load_dataset(path)
+    centre = lambda b: (b[:, :2] + b[:, 2:]) / 2
+    release = d["phases"] == "open"
+    held = centre(d["object_bboxes"][release][:, 0])
+    assert np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1).max() < 0.025
+    monkeypatch.setattr(sim, "SINGLE_AT_FIRST", False)       # the centre's box: 3.2 cm off in the world, 2-3 px
+    assert np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1).min() > 0.03

@@ -404,3 +404,23 @@ def test_second_slot_keeps_its_distance_from_where_the_first_came_to_rest(monkey
     assert np.allclose(sim.slot_offset(2, 1, near), [0, 0.042])                     # as far away as allowed
     assert np.allclose(sim.slot_offset(2, 1, np.array([0, -0.036])), [0, 0.036])   # 7.2 cm apart
     assert np.allclose(sim.slot_offset(2, 1, np.array([[0, -0.05]] * 3)), [[0, 0.036]] * 3)   # never nearer
+
+
+def test_single_spot_sends_the_single_target_where_long_puts_its_first(env, monkeypatch):
+    """SINGLE_AT_FIRST (LARA_SINGLE_SPOT=first): the `single` target's slot, the expert's placement and place_bbox are
+    long's first spot, SLOT_FIRST before the centre, instead of the centre."""
+    assert np.allclose(sim.slot_offset(1, 0, np.zeros(2)), 0)
+    monkeypatch.setattr(sim, "SINGLE_AT_FIRST", True)
+    assert np.allclose(sim.slot_offset(1, 0, np.zeros(2)), [0, -sim.SLOT_FIRST])
+    obs, info = env.reset(seed=5)
+    expert = sim.ScriptedExpert(env, seed=5)
+    for _ in range(env.max_steps):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert info["success"]
+    rel = env.body_pos(env.task.targets[0])[:2] - env.body_pos(env.task.container)[:2]
+    assert np.linalg.norm(rel - [0, -sim.SLOT_FIRST]) < 0.008          # set down at the spot, not the centre (3.2 cm)
+    box = env.place_bbox(0)
+    target = env.bbox(env.task.targets[0])
+    assert np.abs((box[:2] + box[2:]) / 2 - (target[:2] + target[2:]) / 2).max() < 0.03
