@@ -412,13 +412,7 @@ def test_single_spot_sends_the_single_target_where_long_puts_its_first(env, monk
     assert np.allclose(sim.slot_offset(1, 0, np.zeros(2)), 0)
     monkeypatch.setattr(sim, "SINGLE_AT_FIRST", True)
     assert np.allclose(sim.slot_offset(1, 0, np.zeros(2)), [0, -sim.SLOT_FIRST])
-    obs, info = env.reset(seed=5)
-    expert = sim.ScriptedExpert(env, seed=5)
-    for _ in range(env.max_steps):
-        obs, _, terminated, truncated, info = env.step(expert.act(obs))
-        if terminated or truncated:
-            break
-    assert info["success"]
+    assert sim.run_expert_episode(env, 5)[0]
     rel = env.body_pos(env.task.targets[0])[:2] - env.body_pos(env.task.container)[:2]
     assert np.linalg.norm(rel - [0, -sim.SLOT_FIRST]) < 0.008          # set down at the spot, not the centre (3.2 cm)
     box = env.place_bbox(0)
