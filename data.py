@@ -489,8 +489,8 @@ def place_bboxes(d):
     k, c = d["segment_target"], d["container_pos"].astype(np.float64)
     single = np.isnan(d["object_pos"][:, -1, 0]) | (d["object_pos"].shape[1] == 1)    # padded, or a single-only file
     first = d["object_pos"][:, 0, :2] - c[:, :2]
-    slot = np.where(single[:, None], sim.slot_offset(1, 0, first), np.where((k == 0)[:, None], sim.slot_offset(2, 0, first),
-                                                   sim.slot_offset(2, 1, first)))
+    in_long = np.where((k == 0)[:, None], sim.slot_offset(2, 0, first), sim.slot_offset(2, 1, first))
+    slot = np.where(single[:, None], sim.slot_offset(1, 0, first), in_long)
     env = sim.PickPlaceEnv()           # only for its camera, which never moves
     sim.mujoco.mj_forward(env.model, env.data)
     out = env.slot_bbox(c, slot, d["object_bboxes"][np.arange(len(k)), k])

@@ -344,7 +344,8 @@ def test_release_watch_tells_a_placement_from_a_drop():
     assert all(v["within_1cm"] == 1 and v["dropped_3.5cm"] == 0 and v["moving"] == 0 for v in r.values()), r
     assert abs(r[1]["first_r"] - sim.SLOT_FIRST) < 0.01 and r[1]["gap"] > 2 * sim.HALF and r[1]["no_room"] == 0, r
     assert "gap" not in r[0]
-    let_go = [{"target": 1, "slot_err": 0.0, "drop": 0.0, "speed": 0.0, "first_r": 0.01, "gap": g} for g in (0.03, 0.07)]
+    let_go = [{"target": 1, "slot_err": 0.0, "drop": 0.0, "speed": 0.0, "first_r": 0.01, "gap": g}
+              for g in (0.03, 0.07)]
     assert ev.release_scores(let_go)[1]["no_room"] == 0.5        # one of the two let go on or against the first
     watch = ev.ReleaseWatch(_OpensHigh(env), env)
     ev.rollout(watch, env, ev.data.EVAL_SEED_START)

@@ -418,3 +418,14 @@ def test_single_spot_sends_the_single_target_where_long_puts_its_first(env, monk
     box = env.place_bbox(0)
     target = env.bbox(env.task.targets[0])
     assert np.abs((box[:2] + box[2:]) / 2 - (target[:2] + target[2:]) / 2).max() < 0.03
+
+
+def test_a_misspelt_single_spot_is_refused():
+    """LARA_SINGLE_SPOT takes 'centre' or 'first'; anything else stops at import with a message, not a silent centre."""
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "LARA_SINGLE_SPOT": "frist"}
+    run = subprocess.run([sys.executable, "-c", "import sim"], env=env, capture_output=True, text=True,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert run.returncode != 0 and "use 'centre' (the default) or 'first'" in run.stderr
