@@ -246,10 +246,11 @@ def release_scores(releases):
                   "within_1cm": float(np.mean(r["slot_err"] < 0.01)), "drop": float(np.median(r["drop"])),
                   "dropped_3.5cm": float(np.mean(r["drop"] > 0.035)), "speed": float(np.median(r["speed"])),
                   "moving": float(np.mean(r["speed"] > 0.005))}
-        gap = np.array([x["gap"] for x in releases if x["target"] == i and "gap" in x])
-        if len(gap):         # the second target: the first's distance from the centre, and the two targets' apart
-            out[i].update(first_r=float(np.median([x["first_r"] for x in releases if "first_r" in x])),
-                          gap=float(np.median(gap)), no_room=float(np.mean(gap < 2 * sim.HALF)))
+        second = [x for x in releases if x["target"] == i and "gap" in x]
+        if second:           # the second target: the first's distance from the centre, and the two targets' apart
+            gap = np.array([x["gap"] for x in second])
+            out[i].update(first_r=float(np.median([x["first_r"] for x in second])), gap=float(np.median(gap)),
+                          no_room=float(np.mean(gap < 2 * sim.HALF)))
     return out
 
 

@@ -104,12 +104,15 @@ class Policy:
         """One call of model.generate on this observation: its whole output dict."""
         image = torch.as_tensor(obs["image"][None]).to(self.device)
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
-        if self.oracle:
+        boxes = None
+        if self.oracle or self.true_boxes:      # the diagnostics that act on the true boxes (oracle_boxes)
             if "boxes" not in obs:
-                raise ValueError("this checkpoint's DiT reads the true boxes (stage3_flow.py --oracle-boxes, a "
-                                 "diagnostic): evaluate it with eval.rollout, which puts them in obs['boxes']")
-            state = dit_state({"state": state, "boxes": torch.as_tensor(obs["boxes"], dtype=torch.float32)[None]},
-                              self.dit)
+                raise ValueError("this policy acts on the true boxes (a diagnostic: stage3_flow.py --oracle-boxes, or "
+                                 "true_boxes): evaluate it with eval.rollout, which puts them in obs['boxes']")
+            boxes = torch.as_tensor(obs["boxes"], dtype=torch.float32).reshape(1, 8).to(self.device)
+        if self.oracle:
+            state = dit_state({"state": state, "boxes": boxes.reshape(1, 2, 4)}, self.dit)
+            boxes = None                        # an oracle DiT reads them as state, not in place of a readout
         noise_scale, flow_steps = self.noise_scale, self.flow_steps
         if self.unstick and self.dit is not None:
             # the mean chunk is deterministic: a hand that is back where it was at the last query (within `unstick`
@@ -118,11 +121,6 @@ class Policy:
             if self.last_state is not None and np.abs(s - self.last_state).max() < self.unstick:
                 noise_scale, flow_steps = 1.0, 4
             self.last_state = s
-        boxes = None
-        if self.true_boxes:
-            if "boxes" not in obs:
-                raise ValueError("true_boxes: evaluate with eval.rollout, which puts the true boxes in obs['boxes']")
-            boxes = torch.as_tensor(obs["boxes"], dtype=torch.float32).reshape(1, 8).to(self.device)
         return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
                         noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes)

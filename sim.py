@@ -386,9 +386,10 @@ SLOT_APART = 0.064   # and the second at least this far from wherever the first 
 SLOT_MAX = 0.032     # ... but never farther than this from the centre
 if os.environ.get("LARA_SLOTS"):   # an experiment (README, twelfth round): LARA_SLOTS=first,apart,max in metres
     SLOT_FIRST, SLOT_APART, SLOT_MAX = (float(v) for v in os.environ["LARA_SLOTS"].split(","))
-if os.environ.get("LARA_SINGLE_SPOT", "centre") not in ("centre", "first"):
-    raise SystemExit(f"LARA_SINGLE_SPOT={os.environ['LARA_SINGLE_SPOT']!r}: use 'centre' (the default) or 'first'")
-SINGLE_AT_FIRST = os.environ.get("LARA_SINGLE_SPOT", "centre") == "first"
+_SPOT = os.environ.get("LARA_SINGLE_SPOT", "centre")
+if _SPOT not in ("centre", "first"):
+    raise SystemExit(f"LARA_SINGLE_SPOT={_SPOT!r}: use 'centre' (the default) or 'first'")
+SINGLE_AT_FIRST = _SPOT == "first"
 """`single`'s target goes to the container's centre (False), or to the spot of `long`'s first target (an experiment,
 LARA_SINGLE_SPOT=first: one spot for the first object in both suites, README, thirteenth round)"""
 
