@@ -439,12 +439,12 @@ class GroundingQuestions:
         image = env.render()
         state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
 
-        def sample(prefix, parts, boxes):   # parts: [(ids, role)], all of them CoT text
+        def sample(prefix, parts, boxes, world=NO_WORLD):   # parts: [(ids, role)], all of them CoT text
             ids = [i for p, _ in parts for i in p]
             return {"prefix": prefix, "tokens": ids, "types": [TEXT] * len(ids), "cot_mask": [True] * len(ids),
                     "act_mask": [False] * len(ids), "role": [r for p, r in parts for _ in p], "image": image,
                     "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
-                    "boxes": np.stack(boxes).astype(np.float32)}
+                    "boxes": np.stack(boxes).astype(np.float32), "world": world}
 
         out = []
         if self.task and n_questions > 0:
@@ -456,7 +456,8 @@ class GroundingQuestions:
             out.append(sample(prompt_ids(self.tok, task.instruction),
                               [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
                               [env.bbox(obj), env.place_bbox(1 if placed else 0) if self.place_box
-                               else env.bbox(cont)]))
+                               else env.bbox(cont)],
+                              world_points(env.body_pos(obj), env.place_point(1 if placed else 0))))
         for name in self.rng.permutation(list(task.names))[:n_questions - len(out)]:
             question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(task.names[name])
             box = env.bbox(name)
@@ -481,21 +482,42 @@ class GroundingQuestions:
         return [{**self.scene(1, placed=bool(placed) and self.rng.random() < placed)[0], **tail} for _ in range(n)]
 
 
+def _slots(d):
+    """Per step of a loaded dataset: the current target (segment_target), the container's position, and the scripted
+    expert's slot for that target in the container (sim.slot_offset, without its jitter), (x, y) from its centre."""
+    k, c = d["segment_target"], d["container_pos"].astype(np.float64)
+    single = np.isnan(d["object_pos"][:, -1, 0]) | (d["object_pos"].shape[1] == 1)    # padded, or a single-only file
+    first = d["object_pos"][:, 0, :2] - c[:, :2]
+    in_long = np.where((k == 0)[:, None], sim.slot_offset(2, 0, first), sim.slot_offset(2, 1, first))
+    return k, c, np.where(single[:, None], sim.slot_offset(1, 0, first), in_long)
+
+
 def place_bboxes(d):
     """Per step of a loaded dataset, the box of where its current target (segment_target) goes: the scripted expert's
     slot in the container (sim.slot_offset, without its jitter), as big as the target's box
     (sim.PickPlaceEnv.slot_bbox). In `long` the second target's slot lies opposite wherever the first came to rest,
     so only the image tells it."""
-    k, c = d["segment_target"], d["container_pos"].astype(np.float64)
-    single = np.isnan(d["object_pos"][:, -1, 0]) | (d["object_pos"].shape[1] == 1)    # padded, or a single-only file
-    first = d["object_pos"][:, 0, :2] - c[:, :2]
-    in_long = np.where((k == 0)[:, None], sim.slot_offset(2, 0, first), sim.slot_offset(2, 1, first))
-    slot = np.where(single[:, None], sim.slot_offset(1, 0, first), in_long)
+    k, c, slot = _slots(d)
     env = sim.PickPlaceEnv()           # only for its camera, which never moves
     sim.mujoco.mj_forward(env.model, env.data)
     out = env.slot_bbox(c, slot, d["object_bboxes"][np.arange(len(k)), k])
     env.close()
     return out.astype(np.float32)
+
+
+def world_points(target, place):
+    """(..., 3) and (..., 3) in metres -> the "world" label (..., 2, 3): the current target's centre and where it goes,
+    each normalised as the end effector's state (normalize_state), so that the DiT reads them in the state's frame."""
+    low, high = np.array(STATE_STATS["low"][:3]), np.array(STATE_STATS["high"][:3])
+    return ((np.stack([target, place], -2) - low) / (high - low)).astype(np.float32)
+
+
+def place_points(d):
+    """Per step of a loaded dataset, the world label (world_points): the current target's centre, and the point
+    where the expert sets it down (its slot, PLACE_Z above the container's origin), in the table's frame."""
+    k, c, slot = _slots(d)
+    target = d["object_pos"][np.arange(len(k)), k].astype(np.float64)
+    return world_points(target, np.concatenate([c[:, :2] + slot, c[:, 2:] + sim.PLACE_Z], 1))
 
 
 def stage3_tail(tok, n_think=3):
@@ -559,6 +581,7 @@ class SequenceDataset:
         self.bbox, self.container_bbox = d["bbox"], d["container_bbox"]   # what the grounding head must find
         if place_box:          # the "boxes" label's second box: where the target goes, not the whole container
             self.container_bbox = place_bboxes(d)
+        self.world = place_points(d)       # the DiT's world readout's label (stage3_flow.py --world-head)
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
         self.episode = d["episode"]
@@ -609,7 +632,7 @@ class SequenceDataset:
         return {"prefix": self.prefix[self.episode[t]], "tokens": ids, "types": types, "cot_mask": cot,
                 "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
                 "state": self.states[t], "actions": self.chunks[t],
-                "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32)}
+                "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32), "world": self.world[t]}
 
     def batch(self, idx):
         return collate([self[int(i)] for i in idx], self.tok.pad_id)
@@ -641,7 +664,11 @@ def collate(samples, pad_id=0):
             "instr": torch.from_numpy(instr),
             "act_mask": torch.from_numpy(act), "role": torch.from_numpy(role), "image": stack("image"),
             "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions"),
-            "boxes": stack("boxes")}
+            "boxes": stack("boxes"),
+            "world": torch.from_numpy(np.stack([s.get("world", NO_WORLD) for s in samples]))}
+
+
+NO_WORLD = np.zeros((2, 3), np.float32)   # the world label of a sample without one (a grounding question)
 
 
 def random_shift(image, k, generator=None):

@@ -61,6 +61,65 @@ def action_reliance(ck, dataset, n=256, seed=0):
             "shuffled DiT state": loss(b, state[perm])}
 
 
+PLACE_GROUPS = (("1st carry", 0, "carry"), ("1st lower", 0, "lower"), ("2nd carry", 1, "carry"),
+                ("2nd lower", 1, "lower"))
+
+
+@torch.no_grad()
+def place_gain(policy, dataset, n=64, shift=0.02, seed=0, without_vlm=False):
+    """How hard does the DiT steer toward where it is told to set the target down? On n frames of each PLACE_GROUPS
+    (target, expert phase) of `dataset` (a `long` file), move the place point by `shift` metres along x, then along
+    y: the place box moved as its projection moves, and for a world-head DiT the world label's place point too (its
+    VLM states and everything else unchanged). The gain is the mean change of the first action of the mean chunk
+    (one Euler step from zero noise) along the shifted axis, in the env's action units (1: MAX_DELTA, 2 cm a step).
+    The expert's gain on the same frames: its recorded action
+    with the goal moved, clip(a + shift / MAX_DELTA) - clip(a) (exact where the recorded action is not saturated).
+    without_vlm: the DiT sees the VLM states zeroed (as the rows of stage3_flow.py --cond-drop do), so that it has
+    only the state and the readouts' values to steer by.
+    policy: an eval.Policy of a --box-head --place-box Stage III checkpoint. {group: {'dit', 'expert', 'n'}}."""
+    dit = policy.dit
+    if dit is None or dit.boxes is None or not dit.cfg.place_box:
+        raise ValueError("place_gain moves the place box: use a --box-head --place-box Stage III checkpoint")
+    model, tok, fast = policy.model, policy.tok, policy.fast
+    d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
+    ds = data.SequenceDataset(d, tok, fast, mode="stage3", img_next=policy.dcfg["img_next"], place_box=True)
+    phase, target = d["phases"][ds.index], d["segment_target"][ds.index]
+    env = sim.PickPlaceEnv()                       # its camera, to move the place box as the place point moves
+    sim.mujoco.mj_forward(env.model, env.data)
+    low, high = (np.array(data.STATE_STATS[k][:3]) for k in ("low", "high"))
+    rng, out, half = np.random.default_rng(seed), {}, fast._mid_half()[1]     # normalised action -> env units
+    for name, k, ph in PLACE_GROUPS:
+        rows = np.flatnonzero((target == k) & (phase == ph))
+        if len(rows) == 0:
+            continue
+        b = ds.batch(rng.choice(rows, min(n, len(rows)), replace=False))
+        cond, pad = dit_condition(model, b)
+        cond = cond * 0 if without_vlm else cond
+        zero = torch.zeros_like(b["actions"])
+        boxes, world = b["boxes"].flatten(1), b["world"].flatten(1) if dit.world is not None else None
+        base = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=boxes, world=world)[:, 0]
+        place = b["world"][:, 1].numpy() * (high - low) + low                     # metres
+        gains, expert = [], []
+        for axis in (0, 1):
+            delta = np.zeros(3)
+            delta[axis] = shift
+            du = (env.project(place + delta) - env.project(place)) / env.image_size       # (B, 2) image widths
+            moved = boxes.clone()
+            moved[:, [4, 6]] += torch.as_tensor(du[:, :1], dtype=moved.dtype)
+            moved[:, [5, 7]] += torch.as_tensor(du[:, 1:], dtype=moved.dtype)
+            w = None
+            if world is not None:
+                w = world.clone()
+                w[:, 3 + axis] += shift / (high - low)[axis]
+            a = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=moved, world=w)[:, 0]
+            gains.append((a[:, axis] - base[:, axis]).mean().item() * half[axis])        # in the env's units
+            rec = fast.unnormalize(b["actions"][:, 0].numpy())[:, axis]
+            expert.append(float(np.mean(np.clip(rec + shift / sim.MAX_DELTA, -1, 1) - np.clip(rec, -1, 1))))
+        out[name] = {"dit": float(np.mean(gains)), "expert": float(np.mean(expert)), "n": len(b["state"])}
+    env.close()
+    return out
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Grounding: the BBox at t = 0, answers to grounding questions, where the BBox positions look
 # ----------------------------------------------------------------------------------------------------------------

@@ -29,7 +29,8 @@ import torch
 import data
 import sim
 from diagnostics import (ExpertPolicy, ReleaseWatch, action_reliance, attention_png, bbox_at_start, bbox_attention,
-                         bench_model, collect_latents, effective_rank, frame_strip, latent_figure, readout_after_first,
+                         bench_model, collect_latents, effective_rank, frame_strip, latent_figure, place_gain,
+                         readout_after_first,
                          readout_at_start, release_scores, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
@@ -110,6 +111,9 @@ class Policy:
                 raise ValueError("this policy acts on the true boxes (a diagnostic: stage3_flow.py --oracle-boxes, or "
                                  "true_boxes): evaluate it with eval.rollout, which puts them in obs['boxes']")
             boxes = torch.as_tensor(obs["boxes"], dtype=torch.float32).reshape(1, 8).to(self.device)
+        world = None
+        if self.true_boxes and self.dit.world is not None:     # a world readout: its true values too
+            world = torch.as_tensor(obs["world"], dtype=torch.float32).reshape(1, 6).to(self.device)
         if self.oracle:
             state = dit_state({"state": state, "boxes": boxes.reshape(1, 2, 4)}, self.dit)
             boxes = None                        # an oracle DiT reads them as state, not in place of a readout
@@ -123,7 +127,7 @@ class Policy:
             self.last_state = s
         return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
-                        noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes)
+                        noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world)
 
     def chunk(self, obs):
         """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
@@ -220,14 +224,27 @@ IDLE_STEPS, IDLE_RANGE = 40, 0.02   # "idle hand": over the last 40 steps of a f
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
 
-def oracle_boxes(env, place=False):
-    """The true (2, 4) boxes of the current target (the first one not yet released in the container) and of the
-    container, for a policy whose DiT reads them (stage3_flow.py --oracle-boxes, a diagnostic). place: the second
-    box is where the current target goes (env.place_bbox), as a --place-box readout reads it."""
+def current_target(env):
+    """The index of the current target: the first one not yet released in the container (the last when all are)."""
     task = env.task
-    i = next((i for i, n in enumerate(task.targets) if not env.in_container(n) or env.held(n)), len(task.targets) - 1)
-    second = env.place_bbox(i) if place else env.bbox(task.container)
-    return np.array([env.bbox(task.targets[i]), second], np.float32)
+    free = (i for i, n in enumerate(task.targets) if not env.in_container(n) or env.held(n))
+    return next(free, len(task.targets) - 1)
+
+
+def oracle_boxes(env, place=False):
+    """The true (2, 4) boxes of the current target and of the container, for a policy whose DiT reads them
+    (stage3_flow.py --oracle-boxes, a diagnostic). place: the second box is where the current target goes
+    (env.place_bbox), as a --place-box readout reads it."""
+    i = current_target(env)
+    second = env.place_bbox(i) if place else env.bbox(env.task.container)
+    return np.array([env.bbox(env.task.targets[i]), second], np.float32)
+
+
+def oracle_world(env):
+    """The true world label (2, 3) of the current target, for --true-boxes on a world-head DiT
+    (stage3_flow.py --world-head): its centre and where the expert would set it down (data.world_points)."""
+    i = current_target(env)
+    return data.world_points(env.body_pos(env.task.targets[i]), env.place_point(i))
 
 
 def rollout(policy, env, seed, perturb=None, frames_every=0):
@@ -265,6 +282,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             obs = {**obs, "boxes": oracle_boxes(env)}
         elif getattr(policy, "true_boxes", False):
             obs = {**obs, "boxes": oracle_boxes(env, place=policy.dit.cfg.place_box)}
+            if policy.dit.world is not None:
+                obs["world"] = oracle_world(env)
         action = policy.act(obs)
         if closed_on is None and action[3] > 0:
             closed_on = bool(np.linalg.norm(env.ee_pos() - env.body_pos(targets[0])) < GRASP_TOL)
@@ -784,6 +803,10 @@ class Args:
     BBox IoU and which target the t = 0 Subtask names"""
     data: str = "data/single.npz,data/long.npz"
     """dataset file(s) for --grounding's image reliance"""
+    place_gain: bool = False
+    """for a --box-head --place-box Stage III --ckpt: how hard its DiT steers toward where it is told to set the
+    target down, against the expert, on frames of the carry and the lowering in the `long` file of --data
+    (diagnostics.place_gain)"""
     placements: bool = False
     """`long`: how --ckpt (or "expert", the scripted expert) lets its targets go, per target: the slot error, the drop
     height and the hand's speed at each release (diagnostics.ReleaseWatch)"""
@@ -845,6 +868,16 @@ def main(argv=None):
             if "place" in r:
                 print(f"  and its place box (where the second object goes) has IoU {r['place']['iou']:.3f}, centre "
                       f"error {r['place']['centre_err']:.3f}")
+        return res
+    if args.place_gain:
+        path = next((p for p in args.data.split(",") if "long" in os.path.basename(p)), args.data)
+        policy = Policy(args.ckpt)
+        res = {"with": place_gain(policy, path), "without": place_gain(policy, path, without_vlm=True)}
+        print(f"{args.ckpt} on {path}: the first action's change when the place point moves 2 cm (x and y, mean), "
+              f"in action units (1 = {100 * sim.MAX_DELTA:.0f} cm a step)")
+        for k, v in res["with"].items():
+            print(f"  {k}: DiT {v['dit']:.3f} ({res['without'][k]['dit']:.3f} with the VLM states zeroed), expert "
+                  f"{v['expert']:.3f} (n = {v['n']})")
         return res
     if args.placements:
         policy = "expert" if args.ckpt == "expert" else Policy(args.ckpt, true_boxes=args.true_boxes)

@@ -630,6 +630,9 @@ class DiTConfig:
     box_head: bool = False       # read the target's and the container's boxes off the VLM states (BoxReadout) and
                                  # put them beside the state (stage3_flow.py --box-head; not in the paper)
     place_box: bool = False      # its second box is where the target goes, not the container (--place-box)
+    world_head: bool = False     # also read the target's centre and where it goes in the table's frame (a BoxReadout)
+                                 # and give the DiT their offsets from the hand and from each other (--world-head)
+    world_span: tuple = (0.4, 0.34, 0.228)   # metres per unit of the normalised state's x, y, z (data.STATE_STATS)
 
 
 def timestep_embedding(tau, dim):
@@ -684,12 +687,12 @@ class BoxReadout(nn.Module):
     the true boxes (stage3_flow.py --box-head, L_box), it turns what the VLM knows of where things are into the 8
     numbers that the eighth round's oracle DiT got from the simulator."""
 
-    def __init__(self, d, n_head=4):
+    def __init__(self, d, n_head=4, n_out=4):
         super().__init__()
         self.n_head = n_head
         self.query = nn.Parameter(torch.randn(2, d) * 0.02)        # the target, the container
         self.kv = nn.Linear(d, 2 * d)
-        self.mlp = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 4))
+        self.mlp = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, n_out))
 
     def forward(self, cond, cond_pad):
         B, T, d = cond.shape
@@ -698,7 +701,18 @@ class BoxReadout(nn.Module):
         q = self.query.view(1, 2, h, d // h).transpose(1, 2).expand(B, -1, -1, -1)            # (B, h, 2, dh)
         mask = ~cond_pad[:, None, None] if cond_pad.any() else None
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(B, 2, d)
-        return torch.sigmoid(self.mlp(o)).flatten(1)                                            # (B, 8)
+        return torch.sigmoid(self.mlp(o)).flatten(1)                                            # (B, 2 n_out)
+
+
+WORLD_UNIT = 0.1    # metres: the world offsets the DiT reads are in tenths of a metre (an action of 1 moves 2 cm)
+
+
+def world_offsets(world, ee, span):
+    """world (B, 6): the target's centre and where it goes, ee (B, 3): the hand, all normalised as the state ->
+    (B, 6): target - hand and place - target in units of WORLD_UNIT. These are what the expert steers by: it reaches
+    along the first and carries along the second (the object sits in the fingers where it sits)."""
+    span = torch.as_tensor(span, dtype=ee.dtype, device=ee.device) / WORLD_UNIT
+    return torch.cat([(world[:, :3] - ee) * span, (world[:, 3:] - world[:, :3]) * span], 1)
 
 
 class ActionExpert(nn.Module):
@@ -713,6 +727,11 @@ class ActionExpert(nn.Module):
         d = cfg.d_model
         self.boxes = BoxReadout(cfg.d_cond) if cfg.box_head else None
         self.state_in = nn.Linear(len(cfg.state_cols) + 8 * cfg.box_head, d)
+        self.world = BoxReadout(cfg.d_cond, n_out=3) if cfg.world_head else None   # target and place, x y z each
+        if self.world is not None:       # zero-initialised: added to a trained DiT, it changes nothing at first
+            self.world_in = nn.Linear(6, d)
+            nn.init.zeros_(self.world_in.weight)
+            nn.init.zeros_(self.world_in.bias)
         self.future = nn.Parameter(torch.randn(cfg.n_future, d) * 0.02)
         self.action_in = nn.Linear(cfg.action_dim, d)
         self.pos = nn.Parameter(torch.randn(1 + cfg.n_future + cfg.horizon, d) * 0.02)
@@ -725,15 +744,21 @@ class ActionExpert(nn.Module):
         one = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 0.0]).repeat_interleave(d)
         self.register_buffer("ada_one", one, persistent=False)
 
-    def context(self, state, cond, cond_pad, boxes=None):
+    def context(self, state, cond, cond_pad, boxes=None, world=None):
         """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
         of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding).
-        boxes (B, 8): what a box-head DiT reads beside the state instead of its own readout's (training only)."""
+        boxes (B, 8): what a box-head DiT reads beside the state instead of its own readout's; world (B, 6): the same
+        for a world-head DiT (training, or a diagnostic: eval.py --true-boxes)."""
         B, n_pre = state.shape[0], 1 + self.cfg.n_future
+        ee = state[:, :3]
         state = state[:, list(self.cfg.state_cols)]                           # (B, S): all 4 by default
         if self.boxes is not None:       # the boxes it reads itself; L_box alone trains them (no action gradient)
             state = torch.cat([state, self.boxes(cond, cond_pad).detach() if boxes is None else boxes], 1)
-        pre = torch.cat([self.state_in(state)[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
+        s = self.state_in(state)
+        if self.world is not None:       # likewise: L_world alone trains the readout
+            world = self.world(cond, cond_pad).detach() if world is None else world
+            s = s + self.world_in(world_offsets(world, ee, self.cfg.world_span))
+        pre = torch.cat([s[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
         cond = self.cond_proj(cond)                                           # (B, T, d)
         kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
         # padding of the VLM sequence is masked (the official code attends to it); without padding (one observation at
@@ -753,16 +778,16 @@ class ActionExpert(nn.Module):
             x = blk(x, mod, kv, mask)
         return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
 
-    def forward(self, a_tau, tau, state, cond, cond_pad, boxes=None):
+    def forward(self, a_tau, tau, state, cond, cond_pad, boxes=None, world=None):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
-        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes))
+        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes, world))
 
-    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None):
+    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None, world=None):
         """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
         that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus.
         boxes (B, 8): read by a box-head DiT instead of its readout's (a diagnostic: eval.py --true-boxes)."""
         steps = steps or self.cfg.flow_steps
-        ctx = self.context(state, cond, cond_pad, boxes)
+        ctx = self.context(state, cond, cond_pad, boxes, world)
         a, dt = noise, 1.0 / steps
         taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
         mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
@@ -779,16 +804,18 @@ def sample_tau(n, dist, device=None):
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 
 
-def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, boxes=None):
+def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, boxes=None, world=None):
     """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III).
-    samples > 1 draws that many (eps, tau) per sample on the same condition h. boxes: see ActionExpert.context."""
+    samples > 1 draws that many (eps, tau) per sample on the same condition h. boxes, world: see
+    ActionExpert.context."""
     if samples > 1:
         actions, state, cond, cond_pad = (x.repeat_interleave(samples, 0) for x in (actions, state, cond, cond_pad))
         boxes = None if boxes is None else boxes.repeat_interleave(samples, 0)
+        world = None if world is None else world.repeat_interleave(samples, 0)
     eps = torch.randn_like(actions)
     tau = sample_tau(actions.shape[0], dit.cfg.tau_dist, actions.device)
     a_tau = (1 - tau[:, None, None]) * eps + tau[:, None, None] * actions
-    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad, boxes), actions - eps)
+    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad, boxes, world), actions - eps)
 
 
 def euler_sample(velocity, noise, steps):
@@ -849,7 +876,7 @@ class Generator:
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
              max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
-             boxes=None):
+             boxes=None, world=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
@@ -857,8 +884,8 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
-    the DiT's cfg.flow_steps; `boxes` (1, 8), if given, replace a box-head DiT's readout); otherwise from greedy FAST
-    decoding.
+    the DiT's cfg.flow_steps; `boxes` (1, 8) and `world` (1, 6), if given, replace a box-head or world-head DiT's
+    readouts); otherwise from greedy FAST decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
     "cot_ids": the CoT's token ids as generated}.
     """
@@ -889,7 +916,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
-        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, boxes=boxes)[0]
+        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, boxes=boxes, world=world)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

@@ -289,6 +289,12 @@ class PickPlaceEnv(gym.Env):
         c = self.body_pos(self.task.container)
         return slot_offset(len(self.task.targets), index, self.body_pos(self.task.targets[0])[:2] - c[:2])
 
+    def place_point(self, index):
+        """Where the scripted expert sets target `index` of the current task down (without its jitter): its slot, at
+        the height of a placed object's centre, (x, y, z) in metres."""
+        c = self.body_pos(self.task.container)
+        return np.append(c[:2] + self.slot(index), c[2] + PLACE_Z)
+
     def place_bbox(self, index):
         """slot_bbox of target `index` of the current task, where the scripted expert puts it (without its jitter)."""
         task = self.task

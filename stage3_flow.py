@@ -100,6 +100,16 @@ class Args(TrainArgs):
     of std --box-noise, instead of its readout's, so that it learns to trust boxes that are about right (0: off)"""
     box_noise: float = 0.03
     """std of the noise on the true boxes of --box-teacher, in image widths"""
+    world_head: bool = False
+    """the DiT also reads, off the VLM states, the current target's centre and where it goes in the table's frame
+    (a model.BoxReadout of 3 numbers per query, trained by L_world, the L1 error against the sim's positions), and
+    gets their offsets from the hand and from each other, which the expert steers by; with --init-stage stage3 it is
+    added to the trained DiT (zero-initialised). It shares --box-teacher, --box-noise and --box-fresh with the box
+    readout (not in the paper; README, fourteenth round)"""
+    cond_drop: float = 0.0
+    """the fraction of rows whose DiT sees the VLM states zeroed (the readouts still read them): those rows must act on
+    the state and the boxes (and world offsets) alone, so that the DiT learns to steer by them (condition dropout,
+    as classifier-free guidance trains its unconditional model; not in the paper; 0: off; README, fourteenth round)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -170,11 +180,19 @@ def main(argv=None):
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
         state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
-        box_head=args.box_head, place_box=args.place_box and args.box_head)
+        box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head)
+    grow = warm and args.world_head and not dit_cfg.world_head       # a world readout added to a trained DiT
+    if grow:
+        dit_cfg = replace(dit_cfg, world_head=True)
+    if warm and not args.world_head and dit_cfg.world_head:
+        raise SystemExit(f"--init {args.init} has a world readout: go on with --world-head")
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
-        dit.load_state_dict(ck["dit"])
+        missing, _ = dit.load_state_dict(ck["dit"], strict=not grow)
+        assert all(k.startswith("world") for k in missing), missing
     mode = stage3_mode(source, dcfg)
+    if args.world_head and dit.boxes is None:
+        raise SystemExit("--world-head goes with the box readout (--box-head), whose --box-fresh scenes it shares")
     if (args.box_fresh or args.box_teacher) and dit.boxes is None:
         print("stage3: no box readout (--no-box-head), so --box-fresh, --box-teacher and --place-box are off")
         args = replace(args, box_fresh=0, box_teacher=0.0)
@@ -213,27 +231,31 @@ def main(argv=None):
         batch = to_device(data.collate(samples + extra, tok.pad_id), device)
         batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
         cond, pad = dit_condition(model, batch)
-        l_box, boxes = None, None
-        if dit.boxes is not None:
-            read, true = dit.boxes(cond, pad), batch["boxes"].flatten(1)
+        terms, boxes, world, teach = {}, None, None, None
+        for name, head, key in (("box", dit.boxes, "boxes"), ("world", dit.world, "world")):
+            if head is None:                 # L_box, and L_world for a world readout: L1 against the sim's truth
+                continue
+            read, true = head(cond, pad), batch[key].flatten(1)
+            terms[f"L_{name}"] = torch.nn.functional.l1_loss(read[:n], true[:n])
             if extra:
-                l_fresh = torch.nn.functional.l1_loss(read[n:], true[n:])
-            read, true, cond, pad = read[:n], true[:n], cond[:n], pad[:n]
-            l_box = torch.nn.functional.l1_loss(read, true)
-            if args.box_teacher:          # some rows read the true boxes, a little off, instead of the readout's
+                terms[f"L_{name}_fresh"] = torch.nn.functional.l1_loss(read[n:], true[n:])
+            read, true = read[:n], true[:n]
+            if args.box_teacher:          # some rows read the true values, a little off, instead of the readout's
                 noisy = (true + args.box_noise * torch.randn_like(true)).clamp(0, 1)
-                teach = torch.rand(len(true), 1, device=device) < args.box_teacher
-                boxes = torch.where(teach, noisy, read.detach())
+                if teach is None:         # the same rows for both readouts
+                    teach = torch.rand(len(true), 1, device=device) < args.box_teacher
+                read = torch.where(teach, noisy, read.detach())
+                boxes, world = (read, world) if name == "box" else (boxes, read)
+        cond, pad = cond[:n], pad[:n]
+        if args.cond_drop:               # these rows act without the VLM states: on the state and the readouts alone
+            drop = torch.rand(n, 1, 1, device=device) < args.cond_drop
+            cond = cond.masked_fill(drop, 0.0)
         demo = {k: batch[k][:n] for k in ("actions", "state", "boxes")}
         loss = flow_matching_loss(dit, demo["actions"], dit_state(demo, dit), cond, pad, samples=args.flow_samples,
-                                  boxes=boxes)
-        terms = {"L_act_con": loss}
-        if l_box is not None:
-            terms["L_box"] = l_box
-            loss = loss + args.w_box * l_box
-        if extra:
-            terms["L_box_fresh"] = l_fresh
-            loss = loss + args.w_box * l_fresh
+                                  boxes=boxes, world=world)
+        readouts, terms = terms, {"L_act_con": loss, **terms}
+        for l_read in readouts.values():
+            loss = loss + args.w_box * l_read
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 

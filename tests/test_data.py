@@ -564,3 +564,34 @@ def test_place_boxes_of_single_follow_the_single_spot(tmp_path, monkeypatch):
     assert np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1).max() < 0.025
     monkeypatch.setattr(sim, "SINGLE_AT_FIRST", False)       # the centre's box: 3.2 cm off in the world, 2-3 px
     assert np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1).min() > 0.03
+
+
+def test_place_points_are_the_target_and_where_the_expert_sets_it_down(single, long):
+    """data.place_points (the world readout's label, stage3_flow.py --world-head): per step, the current target's
+    centre and where it goes, in the table's frame, normalised as the state. At the release the target lies at its
+    place point (within the expert's jitter and the slack of the fingers); the first column is the target's own
+    position; fresh task scenes carry the same label, live from the sim (eval.oracle_world gives it too)."""
+    import eval as E
+    merged = data.merge_datasets([single, long])
+    w = data.place_points(merged)
+    span = np.array(data.STATE_STATS["high"][:3]) - np.array(data.STATE_STATS["low"][:3])
+    metres = lambda x: x * span + data.STATE_STATS["low"][:3]
+    k = merged["segment_target"]
+    assert np.allclose(metres(w[:, 0]), merged["object_pos"][np.arange(len(k)), k], atol=1e-5)
+    release = merged["phases"] == "open"
+    err = np.linalg.norm(metres(w[release, 1])[:, :2] - metres(w[release, 0])[:, :2], axis=1)
+    assert err.max() < 0.012 and err.mean() < 0.008, (err.max(), err.mean())
+    second = release & (k == 1)
+    assert second.any()
+    cont = merged["container_pos"][second, :2]          # the second's place is not the container's centre
+    assert np.linalg.norm(metres(w[second, 1])[:, :2] - cont, axis=1).min() > 0.025
+    tok, fast = data.build_tokenizers(merged)
+    ds = data.SequenceDataset(merged, tok, fast, mode="stage3")
+    assert np.allclose(ds[5]["world"], w[ds.index[5]])
+    g = data.GroundingQuestions(tok, seed=0, task=True, place_box=True)
+    s = g.task_samples(1, data.stage3_tail(tok), placed=1.0)[0]
+    env = g.envs["long"]
+    assert np.allclose(s["world"], E.oracle_world(env), atol=1e-6)
+    assert np.allclose(metres(s["world"][1]), env.place_point(1), atol=1e-6)
+    question = g.scene(2)[1]                            # a question has no world label: zeros
+    assert data.collate([s, question], tok.pad_id)["world"][1].abs().sum() == 0

@@ -354,3 +354,55 @@ def test_release_watch_tells_a_placement_from_a_drop():
     res = ev.placements("expert", episodes=2)
     assert res["k"] == 2 and res["releases"][1]["n"] == 2
     env.close()
+
+
+def test_place_gain_tells_a_dit_that_steers_by_the_place_point_from_one_that_does_not(sim_dataset):
+    """diagnostics.place_gain moves the place point by 2 cm and reads the change of the first action, in the env's
+    units: a DiT whose action follows its world input's place point one for one (1 = 2 cm a step) scores 1, one
+    that follows the place box scores something, one that ignores both 0; the expert's gain lies in (0, 1]."""
+    from types import SimpleNamespace
+
+    import pytest
+    import torch
+
+    import data
+    import sim
+    from model import TEXT
+    d = data.load_dataset(sim_dataset)
+    tok, fast = data.build_tokenizers(d)
+    half = fast._mid_half()[1]
+    low, high = (np.array(data.STATE_STATS[k][:3]) for k in ("low", "high"))
+
+    class FakeDiT:
+        def __init__(self, by):
+            self.by, self.boxes, self.cfg = by, object(), SimpleNamespace(place_box=True)
+            self.world = object() if by == "world" else None
+
+        def sample(self, noise, state, cond, pad, steps=None, boxes=None, world=None):
+            a = torch.zeros_like(noise)
+            if self.by == "world":       # the place point in metres, as an action that moves there in one step
+                place = world[:, 3:5].numpy() * (high - low)[:2] + low[:2]
+                a[:, 0, :2] = torch.as_tensor(place / (sim.MAX_DELTA * half[:2]), dtype=a.dtype)
+            elif self.by == "box":
+                a[:, 0, :2] = 10 * (boxes[:, 4:6] + boxes[:, 6:8]) / 2     # 10 x the place box centre
+            return a
+
+    def gain(by):
+        model = lambda b: (torch.zeros(len(b["state"]), 3, 8), torch.full((len(b["state"]), 3), TEXT))
+        policy = SimpleNamespace(model=model, dit=FakeDiT(by), tok=tok, fast=fast, dcfg={"img_next": True})
+        return dg.place_gain(policy, d, n=16)
+
+    follows, box, blind = gain("world"), gain("box"), gain("none")
+    seen = []
+    ones = lambda b: (torch.ones(len(b["state"]), 3, 8), torch.full((len(b["state"]), 3), TEXT))
+    policy = SimpleNamespace(model=ones, dit=FakeDiT("none"), tok=tok, fast=fast, dcfg={"img_next": True})
+    policy.dit.sample = lambda noise, state, cond, *a, **k: seen.append(cond.abs().sum().item()) or noise
+    dg.place_gain(policy, d, n=4, without_vlm=True)
+    assert seen and max(seen) == 0                               # without_vlm: the DiT sees zeroed VLM states
+    assert set(follows) == {"1st carry", "1st lower"}           # single: one target
+    for k in follows:
+        assert abs(follows[k]["dit"] - 1.0) < 1e-3, follows[k]
+        assert abs(box[k]["dit"]) > 0.005 and blind[k]["dit"] == 0.0
+        assert 0.3 < follows[k]["expert"] <= 1.0
+    with pytest.raises(ValueError, match="place box"):
+        dg.place_gain(SimpleNamespace(dit=None), d)

@@ -2,8 +2,8 @@
 import torch
 import torch.nn.functional as F
 
-from model import (ACT, IMG, IMG_NEXT, PAD, STATE, TEXT, THINK, ActionExpert, DiTConfig, LaRAVLA, ModelConfig,
-                   euler_sample, flow_matching_loss, lara_attention_mask, vlm_losses)
+from model import (ACT, IMG, IMG_NEXT, PAD, STATE, TEXT, THINK, WORLD_UNIT, ActionExpert, DiTConfig, LaRAVLA,
+                   ModelConfig, euler_sample, flow_matching_loss, lara_attention_mask, vlm_losses, world_offsets)
 
 N_NEXT = 4
 
@@ -189,22 +189,23 @@ def test_dit_learns_a_toy_conditional_distribution():
 
 def test_flow_samples_pair_each_condition_with_its_own_actions():
     """flow_matching_loss(samples=k) trains on k (eps, tau) draws per sample: B * k rows, in which row j holds
-    sample j // k's actions, state, condition and padding (a mix-up would teach the wrong chunk)."""
+    sample j // k's actions, state, condition, padding, boxes and world values (a mix-up would teach the wrong
+    chunk)."""
     seen = {}
 
     class Recorder(torch.nn.Module):
         cfg = DiTConfig(d_cond=4, horizon=2, action_dim=2)
 
-        def forward(self, a_tau, tau, state, cond, pad, boxes):
-            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad, boxes=boxes)
+        def forward(self, a_tau, tau, state, cond, pad, boxes, world):
+            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad, boxes=boxes, world=world)
             return torch.zeros_like(a_tau)
     B, k = 3, 4
     actions = torch.arange(B, dtype=torch.float)[:, None, None].expand(B, 2, 2)
     state, cond = actions[:, 0].clone(), actions[:, :1, :1].expand(B, 5, 4).clone()
     pad = torch.tensor([[False] * 5, [False] * 4 + [True], [False] * 3 + [True] * 2])
-    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k, boxes=state * 10)
+    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k, boxes=state * 10, world=state * 100)
     owner = torch.arange(B).repeat_interleave(k).float()
-    assert torch.equal(seen["boxes"][:, 0], owner * 10)
+    assert torch.equal(seen["boxes"][:, 0], owner * 10) and torch.equal(seen["world"][:, 0], owner * 100)
     assert seen["a_tau"].shape == (B * k, 2, 2) and seen["tau"].unique().numel() == B * k   # fresh draws
     assert torch.equal(seen["state"][:, 0], owner) and torch.equal(seen["cond"][:, 0, 0], owner)
     assert torch.equal(seen["pad"].sum(1), torch.tensor([0, 1, 2]).repeat_interleave(k))
@@ -320,3 +321,34 @@ def test_dit_reads_only_its_state_columns():
         v = dit(a, tau, state, cond, pad)
         assert torch.equal(v, dit(a, tau, moved, cond, pad))
         assert not torch.allclose(v, dit(a, tau, lifted, cond, pad))
+
+
+def test_world_offsets_are_hand_to_target_and_target_to_place_in_tenths_of_a_metre():
+    """model.world_offsets: what a --world-head DiT reads, in the state's frame: target - hand, then place - target,
+    each axis back in metres (world_span per normalised unit) over WORLD_UNIT."""
+    span = (0.4, 0.34, 0.228)
+    ee = torch.tensor([[0.5, 0.5, 0.5]])
+    world = torch.tensor([[0.6, 0.5, 0.25, 0.6, 0.75, 0.25]])     # target +4 cm in x, 5.7 cm lower; place +8.5 cm in y
+    out = world_offsets(world, ee, span)[0]
+    expect = torch.tensor([0.04, 0.0, -0.057, 0.0, 0.085, 0.0]) / WORLD_UNIT
+    assert torch.allclose(out, expect, atol=1e-6), out
+
+
+def test_a_world_readout_added_to_a_trained_dit_changes_nothing_until_it_trains():
+    """ActionExpert with world_head: its world_in starts at zero, so a trained DiT that gains the readout
+    (stage3_flow.py --init-stage stage3 --world-head) gives the same velocity as before; once world_in has weights,
+    the velocity depends on the world values it is handed, and on nothing else new."""
+    torch.manual_seed(0)
+    cfg = DiTConfig(d_cond=8, d_model=16, n_layer=2, n_head=2, horizon=4, n_future=1, box_head=True)
+    old = ActionExpert(cfg).eval()
+    new = ActionExpert(DiTConfig(**{**cfg.__dict__, "world_head": True})).eval()
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert missing and all(k.startswith("world") for k in missing) and not unexpected
+    a, tau, cond, pad = torch.randn(2, 4, 4), torch.rand(2), torch.randn(2, 3, 8), torch.zeros(2, 3, dtype=torch.bool)
+    state, world = torch.rand(2, 4), torch.rand(2, 6)
+    with torch.no_grad():
+        v = old(a, tau, state, cond, pad)
+        assert torch.allclose(v, new(a, tau, state, cond, pad, world=world), atol=1e-6)
+        new.world_in.weight.normal_()
+        assert not torch.allclose(v, new(a, tau, state, cond, pad, world=world), atol=1e-3)
+        assert not torch.allclose(new(a, tau, state, cond, pad, world=world), new(a, tau, state, cond, pad))

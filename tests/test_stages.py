@@ -238,9 +238,9 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
         seen["batches"].append(b)
         return to_device(b, device)
 
-    def record_boxes(dit, actions, state, cond, pad, samples=1, boxes=None):
+    def record_boxes(dit, actions, state, cond, pad, samples=1, boxes=None, world=None):
         seen["boxes"].append((seen["batches"][-1]["boxes"].flatten(1)[:len(actions)], boxes))
-        return flow(dit, actions, state, cond, pad, samples=samples, boxes=boxes)
+        return flow(dit, actions, state, cond, pad, samples=samples, boxes=boxes, world=world)
     monkeypatch.setattr(stage3_flow, "to_device", record_batch)
     monkeypatch.setattr(stage3_flow, "flow_matching_loss", record_boxes)
     base = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "8",
@@ -280,6 +280,59 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
     cont = torch.as_tensor(data.load_dataset(sim_dataset)["container_bbox"])
     for row in seen["batches"][-1]["boxes"][:, 1]:
         assert (cont - row).abs().max(1).values.min() < 1e-6             # --no-place-box: the container's box
+
+
+def test_stage3_world_head_grows_on_a_trained_dit_and_learns_where_things_are(sim_dataset, stage2_run, tmp_path):
+    """--init-stage stage3 --world-head: a trained box-head DiT gains a world readout (test_model checks that it
+    starts as a no-op), L_world falls, and the policy's chunk then depends on the world values; --true-boxes hands it
+    the sim's (eval.oracle_world). A world-head checkpoint goes on only with --world-head."""
+    import eval as E
+    import sim
+    base = ["--data", sim_dataset, "--batch-size", "8", "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3"]
+    first = str(tmp_path / "box")
+    stage3_flow.main(base + ["--init", os.path.join(stage2_run, "ckpt.pt"), "--out", first, "--steps", "2",
+                             "--dit-d-model", "32", "--dit-layers", "2"])
+    grown = str(tmp_path / "world")
+    stage3_flow.main(base + ["--init", os.path.join(first, "ckpt.pt"), "--init-stage", "stage3", "--out", grown,
+                             "--steps", "40", "--world-head"])
+    start, end = first_last(metrics(grown), "L_world", n=1)
+    assert end < 0.8 * start, (start, end)             # 0.18 -> 0.13 in 40 steps
+    assert "L_world_fresh" in metrics(grown)[-1]
+    ck = load_checkpoint(os.path.join(grown, "ckpt.pt"), "stage3")
+    assert ck["dit_config"]["world_head"]
+    env = sim.PickPlaceEnv(suite="long", max_steps=4)
+    obs, info = env.reset(seed=0)
+    true = E.Policy(ck, true_boxes=True)
+    true.reset(info["instruction"])
+    boxes = E.oracle_boxes(env, place=True)
+    here = true.chunk({**obs, "boxes": boxes, "world": E.oracle_world(env)})[0]
+    true.reset(info["instruction"])
+    there = true.chunk({**obs, "boxes": boxes, "world": E.oracle_world(env) + 0.2})[0]
+    assert not np.allclose(here, there)
+    ok, steps, *_ = E.rollout(true, env, 0)
+    assert steps == 4
+    with pytest.raises(SystemExit, match="world readout"):
+        stage3_flow.main(base + ["--init", os.path.join(grown, "ckpt.pt"), "--init-stage", "stage3", "--out",
+                                 str(tmp_path / "x"), "--steps", "2"])
+
+
+def test_stage3_cond_drop_hides_the_vlm_states_from_the_dit_on_its_share_of_rows(sim_dataset, stage2_run, tmp_path,
+                                                                                 monkeypatch):
+    """--cond-drop p: the DiT's flow loss sees the VLM states zeroed on a share p of the rows (all at 1, none at 0),
+    while the readouts still read them (L_box is trained either way)."""
+    seen, flow = [], stage3_flow.flow_matching_loss
+
+    def record(dit, actions, state, cond, pad, **kw):
+        seen.append(cond.detach().abs().sum((1, 2)))
+        return flow(dit, actions, state, cond, pad, **kw)
+    monkeypatch.setattr(stage3_flow, "flow_matching_loss", record)
+    base = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "8", "--steps", "2",
+            "--dit-d-model", "32", "--dit-layers", "2", "--log-every", "1", "--box-fresh", "0"]
+    for p, rows_zero in (("1", 8), ("0", 0)):
+        seen.clear()
+        stage3_flow.main(base + ["--out", str(tmp_path / p), "--cond-drop", p])
+        assert all(int((s == 0).sum()) == rows_zero for s in seen), (p, seen)
+        assert all(r["L_box"] > 0 for r in metrics(str(tmp_path / p)))
 
 
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
