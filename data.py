@@ -520,6 +520,36 @@ def place_points(d):
     return world_points(target, np.concatenate([c[:, :2] + slot, c[:, 2:] + sim.PLACE_Z], 1))
 
 
+STEER_PHASES = ("carry", "lower", "open")   # the expert's xy goal stays where it will set the target down
+
+
+def steer_frames(d, horizon=HORIZON):
+    """Per step of a loaded dataset: does the chunk from here lie wholly in the carry, lowering and release of one
+    target (the expert's phases), where the expert steers in x, y toward one fixed goal, the place point less where
+    the target sits in the fingers? Those chunks can be relabelled for a moved goal (steer_chunks)."""
+    ok = np.isin(d["phases"], STEER_PHASES)
+    same = np.ones(len(ok), bool)
+    for k in range(horizon):
+        j = np.minimum(np.arange(len(ok)) + k, len(ok) - 1)
+        same &= ok[j] & (d["episode"][j] == d["episode"]) & (d["expert_target"][j] == d["expert_target"])
+    return same
+
+
+def steer_chunks(chunks, to_goal, delta):
+    """The chunks (B, H, 4) of steer_frames' frames as the expert would have given them for its x, y goal moved by
+    delta (B, 2) metres. to_goal (B, 2): that goal from the hand at the chunk's first frame (place point - target,
+    metres). The expert moves by clip((goal - hand) / MAX_DELTA) plus its noise; the relabelled chunk keeps each
+    step's residual from that rule and integrates the hand along the new actions (the hand follows its setpoint, so
+    it moves MAX_DELTA per unit of action). delta = 0 gives the chunks back."""
+    D, out = sim.MAX_DELTA, chunks.copy()
+    hand, moved = np.zeros_like(to_goal), np.zeros_like(to_goal)
+    for t in range(chunks.shape[1]):
+        residual = chunks[:, t, :2] - np.clip((to_goal - hand) / D, -1, 1)
+        out[:, t, :2] = np.clip(np.clip((to_goal + delta - moved) / D, -1, 1) + residual, -1, 1)
+        hand, moved = hand + D * chunks[:, t, :2], moved + D * out[:, t, :2]
+    return out
+
+
 def stage3_tail(tok, n_think=3):
     """What follows the prompt in a Stage III sequence: <sot> <thinking> x n_think <eot> [IMG_NEXT x 16], as the
     tokens / types / masks / roles of a sample (the same as SequenceDataset(mode="stage3") writes)."""
@@ -582,6 +612,7 @@ class SequenceDataset:
         if place_box:          # the "boxes" label's second box: where the target goes, not the whole container
             self.container_bbox = place_bboxes(d)
         self.world = place_points(d)       # the DiT's world readout's label (stage3_flow.py --world-head)
+        self.steer = steer_frames(d, horizon)    # chunks stage3_flow.py --place-shift may relabel
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
         self.episode = d["episode"]
@@ -632,7 +663,8 @@ class SequenceDataset:
         return {"prefix": self.prefix[self.episode[t]], "tokens": ids, "types": types, "cot_mask": cot,
                 "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
                 "state": self.states[t], "actions": self.chunks[t],
-                "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32), "world": self.world[t]}
+                "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32), "world": self.world[t],
+                "steer": bool(self.steer[t])}
 
     def batch(self, idx):
         return collate([self[int(i)] for i in idx], self.tok.pad_id)
@@ -665,7 +697,8 @@ def collate(samples, pad_id=0):
             "act_mask": torch.from_numpy(act), "role": torch.from_numpy(role), "image": stack("image"),
             "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions"),
             "boxes": stack("boxes"),
-            "world": torch.from_numpy(np.stack([s.get("world", NO_WORLD) for s in samples]))}
+            "world": torch.from_numpy(np.stack([s.get("world", NO_WORLD) for s in samples])),
+            "steer": torch.tensor([s.get("steer", False) for s in samples])}
 
 
 NO_WORLD = np.zeros((2, 3), np.float32)   # the world label of a sample without one (a grounding question)

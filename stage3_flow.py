@@ -19,9 +19,11 @@ at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone
 import os
 from dataclasses import asdict, dataclass, replace
 
+import numpy as np
 import torch
 
 import data
+import sim
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
@@ -110,6 +112,14 @@ class Args(TrainArgs):
     """the fraction of rows whose DiT sees the VLM states zeroed (the readouts still read them): those rows must act on
     the state and the boxes (and world offsets) alone, so that the DiT learns to steer by them (condition dropout,
     as classifier-free guidance trains its unconditional model; not in the paper; 0: off; README, fourteenth round)"""
+    place_shift: float = 0.0
+    """teach the DiT to steer by its place input: on --place-shift-frac of the rows whose chunk lies in the carry,
+    lowering and release of a target (data.steer_frames), move the place point it reads (the place box, and the world
+    label's with --world-head) by up to this many metres in x and y, and relabel the chunk as the expert would have
+    steered for the moved goal (data.steer_chunks); the image stays as it is (not in the paper; 0: off; README,
+    fourteenth round)"""
+    place_shift_frac: float = 0.5
+    """with --place-shift: the share of those rows that are moved"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -148,6 +158,30 @@ def dit_state(batch, dit):
     if not reads_boxes(dit):
         return batch["state"]
     return torch.cat([batch["state"], batch["boxes"].flatten(1)], 1)
+
+
+def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale):
+    """--place-shift on the rows `rows` (n,) of the demonstrations' part: the place point moved by delta ~ U(-scale,
+    scale) metres in x, y, in the boxes (n, 8) and world values (n, 6) the DiT reads (its readouts' own when None),
+    and the chunks relabelled for the moved goal. Returns (boxes, world, actions)."""
+    boxes = dit.boxes(cond, pad).detach() if boxes is None else boxes.clone()
+    if dit.world is not None:
+        world = dit.world(cond, pad).detach() if world is None else world.clone()
+    low, high = (np.array(data.STATE_STATS[k][:3]) for k in ("low", "high"))
+    true = demo["world"][rows].cpu().numpy().astype(np.float64) * (high - low) + low     # (m, 2, 3) metres
+    delta = np.zeros((len(true), 3))
+    delta[:, :2] = (torch.rand(len(true), 2).numpy() * 2 - 1) * scale
+    du = torch.as_tensor((cam.project(true[:, 1] + delta) - cam.project(true[:, 1])) / cam.image_size,
+                         dtype=boxes.dtype, device=boxes.device)
+    boxes[rows, 4::2] += du[:, :1]                 # the place box: x1, x2 by the projection's u, y1, y2 by its v
+    boxes[rows, 5::2] += du[:, 1:]
+    if world is not None:
+        world[rows, 3:] += torch.as_tensor(delta / (high - low), dtype=world.dtype, device=world.device)
+    raw = fast.unnormalize(demo["actions"][rows].cpu().numpy())
+    moved = data.steer_chunks(raw, true[:, 1, :2] - true[:, 0, :2], delta[:, :2])
+    actions = demo["actions"].clone()
+    actions[rows] = torch.as_tensor(fast.normalize(moved), dtype=actions.dtype, device=actions.device)
+    return boxes, world, actions
 
 
 def dit_condition(model, batch):
@@ -222,6 +256,12 @@ def main(argv=None):
         raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
                          f"block of seeds holds ({data.QA_BLOCK} per process): fewer of them, or more processes")
     tail = data.stage3_tail(tok)
+    cam = None
+    if args.place_shift:
+        if dit.boxes is None or not dit_cfg.place_box:
+            raise SystemExit("--place-shift moves the place box: use it with --box-head --place-box")
+        cam = sim.PickPlaceEnv()       # only for its camera, to move the place box as the place point moves
+        sim.mujoco.mj_forward(cam.model, cam.data)
 
     def loss_fn(step):
         samples = [dataset[int(i)] for i in sample.indices()]
@@ -247,10 +287,15 @@ def main(argv=None):
                 read = torch.where(teach, noisy, read.detach())
                 boxes, world = (read, world) if name == "box" else (boxes, read)
         cond, pad = cond[:n], pad[:n]
+        demo = {k: batch[k][:n] for k in ("actions", "state", "boxes", "world", "steer")}
+        if cam is not None:
+            rows = demo["steer"] & (torch.rand(n, device=device) < args.place_shift_frac)
+            if rows.any():
+                boxes, world, demo["actions"] = shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows,
+                                                            args.place_shift)
         if args.cond_drop:               # these rows act without the VLM states: on the state and the readouts alone
             drop = torch.rand(n, 1, 1, device=device) < args.cond_drop
             cond = cond.masked_fill(drop, 0.0)
-        demo = {k: batch[k][:n] for k in ("actions", "state", "boxes")}
         loss = flow_matching_loss(dit, demo["actions"], dit_state(demo, dit), cond, pad, samples=args.flow_samples,
                                   boxes=boxes, world=world)
         readouts, terms = terms, {"L_act_con": loss, **terms}

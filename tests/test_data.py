@@ -595,3 +595,28 @@ def test_place_points_are_the_target_and_where_the_expert_sets_it_down(single, l
     assert np.allclose(metres(s["world"][1]), env.place_point(1), atol=1e-6)
     question = g.scene(2)[1]                            # a question has no world label: zeros
     assert data.collate([s, question], tok.pad_id)["world"][1].abs().sum() == 0
+
+
+def test_steer_chunks_relabel_the_carry_for_a_moved_goal(long):
+    """data.steer_frames marks the chunks that lie wholly in one target's carry, lowering and release; steer_chunks
+    gives them back unchanged for a goal not moved, and for a goal moved by delta, a hand driven by the relabelled
+    chunk ends delta further on, where a hand driven by the expert's clipped proportional rule reaches its goal."""
+    steer = data.steer_frames(long)
+    assert 0.1 < steer.mean() < 0.5
+    for t in np.flatnonzero(steer)[:50]:
+        assert set(long["phases"][t:t + data.HORIZON]) <= set(data.STEER_PHASES)
+        assert len(set(long["expert_target"][t:t + data.HORIZON])) == 1
+    assert not steer[long["phases"] == "reach"].any()
+    # a noiseless expert 1.5 cm from its goal over 8 steps: it gets there; told the goal is 2 cm further, it goes on
+    D, goal = sim.MAX_DELTA, np.array([[0.015, -0.01]])
+    hand, chunk = np.zeros(2), np.zeros((1, data.HORIZON, 4), np.float32)
+    for t in range(data.HORIZON):
+        chunk[0, t, :2] = np.clip((goal[0] - hand) / D, -1, 1)
+        hand = hand + D * chunk[0, t, :2]
+    assert np.allclose(data.steer_chunks(chunk, goal, np.zeros((1, 2))), chunk)
+    delta = np.array([[0.02, 0.03]])
+    moved = data.steer_chunks(chunk, goal, delta)
+    assert np.allclose(D * moved[0, :, :2].sum(0), goal[0] + delta[0], atol=1e-3)
+    assert np.array_equal(moved[..., 2:], chunk[..., 2:])          # height and gripper as they were
+    noisy = chunk + 0.05                                            # the expert's noise: kept step by step
+    assert np.allclose(data.steer_chunks(noisy, goal, np.zeros((1, 2))), noisy, atol=1e-6)

@@ -316,6 +316,45 @@ def test_stage3_world_head_grows_on_a_trained_dit_and_learns_where_things_are(si
                                  str(tmp_path / "x"), "--steps", "2"])
 
 
+def test_stage3_place_shift_moves_the_place_input_and_relabels_the_chunk(sim_dataset, stage2_run, tmp_path,
+                                                                         monkeypatch):
+    """--place-shift: on carry and lowering rows the DiT is told of a place point moved in x, y (the place box
+    moves) and trains on the chunk relabelled for it; other rows, and every row without the flag, keep the
+    demonstration's boxes and chunk. Without a place box it is refused."""
+    seen, flow = [], stage3_flow.flow_matching_loss
+    batches, to_device = [], stage3_flow.to_device
+
+    def record_batch(b, device):
+        batches.append(b)
+        return to_device(b, device)
+
+    def record(dit, actions, state, cond, pad, boxes=None, **kw):
+        b = batches[-1]
+        seen.append((actions.clone(), b["actions"][:len(actions)].clone(), boxes, b["boxes"][:len(actions)].flatten(1),
+                     b["steer"][:len(actions)]))
+        return flow(dit, actions, state, cond, pad, boxes=boxes, **kw)
+    monkeypatch.setattr(stage3_flow, "to_device", record_batch)
+    monkeypatch.setattr(stage3_flow, "flow_matching_loss", record)
+    base = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "16", "--steps",
+            "6", "--dit-d-model", "32", "--dit-layers", "2", "--log-every", "2", "--box-fresh", "0", "--box-noise", "0",
+            "--box-teacher", "1"]
+    stage3_flow.main(base + ["--out", str(tmp_path / "s"), "--place-shift", "0.03", "--place-shift-frac", "1"])
+    shifted = 0
+    for act, demo, boxes, true, steer in seen:
+        moved = (boxes - true.clamp(0, 1)).abs().amax(1) > 1e-6
+        relabelled = (act - demo).abs().flatten(1).amax(1) > 1e-6
+        assert not moved[~steer].any() and not relabelled[~steer].any()
+        assert torch.equal(boxes[:, :4], true[:, :4].clamp(0, 1))        # the target's box is never moved
+        assert moved[steer].all()
+        shifted += int(relabelled.sum())
+    assert shifted > 0
+    seen.clear()
+    stage3_flow.main(base + ["--out", str(tmp_path / "n")])
+    assert all(torch.equal(act, demo) for act, demo, *_ in seen)
+    with pytest.raises(SystemExit, match="place box"):
+        stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--place-shift", "0.03", "--no-place-box"])
+
+
 def test_stage3_cond_drop_hides_the_vlm_states_from_the_dit_on_its_share_of_rows(sim_dataset, stage2_run, tmp_path,
                                                                                  monkeypatch):
     """--cond-drop p: the DiT's flow loss sees the VLM states zeroed on a share p of the rows (all at 1, none at 0),
