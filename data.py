@@ -512,6 +512,12 @@ def world_points(target, place):
     return ((np.stack([target, place], -2) - low) / (high - low)).astype(np.float32)
 
 
+def world_metres(world):
+    """The inverse of world_points: a world label (..., 3) normalised as the state -> metres."""
+    low, high = np.array(STATE_STATS["low"][:3]), np.array(STATE_STATS["high"][:3])
+    return np.asarray(world, np.float64) * (high - low) + low
+
+
 def place_points(d):
     """Per step of a loaded dataset, the world label (world_points): the current target's centre, and the point
     where the expert sets it down (its slot, PLACE_Z above the container's origin), in the table's frame."""

@@ -27,7 +27,7 @@ import sim
 from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
                    count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
 from stage1_explicit import derangement, shuffle_images
-from stage3_flow import dit_condition, dit_state
+from stage3_flow import dit_condition, dit_state, move_place
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -86,7 +86,6 @@ def place_gain(policy, dataset, n=64, shift=0.02, seed=0, without_vlm=False):
     phase, target = d["phases"][ds.index], d["segment_target"][ds.index]
     env = sim.PickPlaceEnv()                       # its camera, to move the place box as the place point moves
     sim.mujoco.mj_forward(env.model, env.data)
-    low, high = (np.array(data.STATE_STATS[k][:3]) for k in ("low", "high"))
     rng, out, half = np.random.default_rng(seed), {}, fast._mid_half()[1]     # normalised action -> env units
     for name, k, ph in PLACE_GROUPS:
         rows = np.flatnonzero((target == k) & (phase == ph))
@@ -98,26 +97,31 @@ def place_gain(policy, dataset, n=64, shift=0.02, seed=0, without_vlm=False):
         zero = torch.zeros_like(b["actions"])
         boxes, world = b["boxes"].flatten(1), b["world"].flatten(1) if dit.world is not None else None
         base = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=boxes, world=world)[:, 0]
-        place = b["world"][:, 1].numpy() * (high - low) + low                     # metres
+        place = data.world_metres(b["world"][:, 1].numpy())
+        rec = fast.unnormalize(b["actions"][:, 0].numpy())                           # the expert's first actions
         gains, expert = [], []
         for axis in (0, 1):
-            delta = np.zeros(3)
-            delta[axis] = shift
-            du = (env.project(place + delta) - env.project(place)) / env.image_size       # (B, 2) image widths
-            moved = boxes.clone()
-            moved[:, [4, 6]] += torch.as_tensor(du[:, :1], dtype=moved.dtype)
-            moved[:, [5, 7]] += torch.as_tensor(du[:, 1:], dtype=moved.dtype)
-            w = None
-            if world is not None:
-                w = world.clone()
-                w[:, 3 + axis] += shift / (high - low)[axis]
+            delta = np.zeros((len(place), 3))
+            delta[:, axis] = shift
+            moved, w = move_place(env, boxes, world, place, delta)
             a = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=moved, world=w)[:, 0]
             gains.append((a[:, axis] - base[:, axis]).mean().item() * half[axis])        # in the env's units
-            rec = fast.unnormalize(b["actions"][:, 0].numpy())[:, axis]
-            expert.append(float(np.mean(np.clip(rec + shift / sim.MAX_DELTA, -1, 1) - np.clip(rec, -1, 1))))
+            expert.append(float(np.mean(np.clip(rec[:, axis] + shift / sim.MAX_DELTA, -1, 1)
+                                        - np.clip(rec[:, axis], -1, 1))))
         out[name] = {"dit": float(np.mean(gains)), "expert": float(np.mean(expert)), "n": len(b["state"])}
     env.close()
     return out
+
+
+def place_gain_report(policy, dataset, label=""):
+    """eval.py --place-gain: place_gain with the VLM states and without them, printed beside the expert's."""
+    res = {"with": place_gain(policy, dataset), "without": place_gain(policy, dataset, without_vlm=True)}
+    print(f"{label} on {dataset}: the first action's change when the place point moves 2 cm (x and y, mean), in "
+          f"action units (1 = {100 * sim.MAX_DELTA:.0f} cm a step)")
+    for k, v in res["with"].items():
+        print(f"  {k}: DiT {v['dit']:.3f} ({res['without'][k]['dit']:.3f} with the VLM states zeroed), expert "
+              f"{v['expert']:.3f} (n = {v['n']})")
+    return res
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -29,9 +29,8 @@ import torch
 import data
 import sim
 from diagnostics import (ExpertPolicy, ReleaseWatch, action_reliance, attention_png, bbox_at_start, bbox_attention,
-                         bench_model, collect_latents, effective_rank, frame_strip, latent_figure, place_gain,
-                         readout_after_first,
-                         readout_at_start, release_scores, subtask_at_start, write_png)
+                         bench_model, collect_latents, effective_rank, frame_strip, latent_figure, place_gain_report,
+                         readout_after_first, readout_at_start, release_scores, subtask_at_start, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -871,14 +870,7 @@ def main(argv=None):
         return res
     if args.place_gain:
         path = next((p for p in args.data.split(",") if "long" in os.path.basename(p)), args.data)
-        policy = Policy(args.ckpt)
-        res = {"with": place_gain(policy, path), "without": place_gain(policy, path, without_vlm=True)}
-        print(f"{args.ckpt} on {path}: the first action's change when the place point moves 2 cm (x and y, mean), "
-              f"in action units (1 = {100 * sim.MAX_DELTA:.0f} cm a step)")
-        for k, v in res["with"].items():
-            print(f"  {k}: DiT {v['dit']:.3f} ({res['without'][k]['dit']:.3f} with the VLM states zeroed), expert "
-                  f"{v['expert']:.3f} (n = {v['n']})")
-        return res
+        return place_gain_report(Policy(args.ckpt), path, label=args.ckpt)
     if args.placements:
         policy = "expert" if args.ckpt == "expert" else Policy(args.ckpt, true_boxes=args.true_boxes)
         r = placements(policy, args.episodes, data.EVAL_SEED_START + args.seed, args.split)

@@ -160,6 +160,22 @@ def dit_state(batch, dit):
     return torch.cat([batch["state"], batch["boxes"].flatten(1)], 1)
 
 
+def move_place(cam, boxes, world, place, delta):
+    """What a DiT reads when told of a place point moved from `place` (B, 3) by `delta` (B, 3), both in metres: the
+    place box of `boxes` (B, 8) moved as the point's projection on cam's image moves, and the place point of `world`
+    (B, 6; None: no world readout) moved by delta. Returns new tensors (boxes, world)."""
+    du = torch.as_tensor((cam.project(place + delta) - cam.project(place)) / cam.image_size, dtype=boxes.dtype,
+                         device=boxes.device)
+    boxes = boxes.clone()
+    boxes[:, 4::2] += du[:, :1]                 # the place box: x1, x2 by the projection's u, y1, y2 by its v
+    boxes[:, 5::2] += du[:, 1:]
+    if world is not None:
+        span = np.array(data.STATE_STATS["high"][:3]) - np.array(data.STATE_STATS["low"][:3])
+        world = world.clone()
+        world[:, 3:] += torch.as_tensor(delta / span, dtype=world.dtype, device=world.device)
+    return boxes, world
+
+
 def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale):
     """--place-shift on the rows `rows` (n,) of the demonstrations' part: the place point moved by delta ~ U(-scale,
     scale) metres in x, y, in the boxes (n, 8) and world values (n, 6) the DiT reads (its readouts' own when None),
@@ -167,16 +183,12 @@ def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale):
     boxes = dit.boxes(cond, pad).detach() if boxes is None else boxes.clone()
     if dit.world is not None:
         world = dit.world(cond, pad).detach() if world is None else world.clone()
-    low, high = (np.array(data.STATE_STATS[k][:3]) for k in ("low", "high"))
-    true = demo["world"][rows].cpu().numpy().astype(np.float64) * (high - low) + low     # (m, 2, 3) metres
+    true = data.world_metres(demo["world"][rows].cpu().numpy())                         # (m, 2, 3)
     delta = np.zeros((len(true), 3))
     delta[:, :2] = (torch.rand(len(true), 2).numpy() * 2 - 1) * scale
-    du = torch.as_tensor((cam.project(true[:, 1] + delta) - cam.project(true[:, 1])) / cam.image_size,
-                         dtype=boxes.dtype, device=boxes.device)
-    boxes[rows, 4::2] += du[:, :1]                 # the place box: x1, x2 by the projection's u, y1, y2 by its v
-    boxes[rows, 5::2] += du[:, 1:]
+    boxes[rows], moved_world = move_place(cam, boxes[rows], None if world is None else world[rows], true[:, 1], delta)
     if world is not None:
-        world[rows, 3:] += torch.as_tensor(delta / (high - low), dtype=world.dtype, device=world.device)
+        world[rows] = moved_world
     raw = fast.unnormalize(demo["actions"][rows].cpu().numpy())
     moved = data.steer_chunks(raw, true[:, 1, :2] - true[:, 0, :2], delta[:, :2])
     actions = demo["actions"].clone()
