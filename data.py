@@ -410,13 +410,16 @@ class GroundingQuestions:
     {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
     itself, not only a question, is grounded where the gripper tells nothing."""
 
-    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
         task: the first sample of every scene is the scene's own task (see above), the rest are questions.
         place_box: the task sample's second box is where its target goes (sim.PickPlaceEnv.place_bbox), not the
-        container's (SequenceDataset's place_box)."""
-        self.tok, self.horizon, self.task, self.place_box = tok, horizon, task, place_box
+        container's (SequenceDataset's place_box).
+        placed: with task, the share of batch()'s scenes that are `long` ones with the first target already in the
+        container (scene(placed=True)), whose task sample names the second target: the demonstrations show that turn
+        only with the hand just back from the container, which tells it (README, fifteenth round)."""
+        self.tok, self.horizon, self.task, self.place_box, self.placed = tok, horizon, task, place_box, placed
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
         self.next_seed = QA_SEED_START + QA_BLOCK * block
@@ -470,7 +473,8 @@ class GroundingQuestions:
         """n questions, per_scene of them about each scene (a scene costs about 8 ms to set up and render)."""
         samples = []
         while len(samples) < n:
-            samples += self.scene(min(per_scene, n - len(samples)))
+            placed = bool(self.task and self.placed) and self.rng.random() < self.placed
+            samples += self.scene(min(per_scene, n - len(samples)), placed=placed)
         return collate(samples, self.tok.pad_id)
 
     def task_samples(self, n, tail, placed=0.0):

@@ -224,6 +224,48 @@ def read_boxes(policy, obs, instruction):
     return policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)))[0].view(2, 4).numpy()
 
 
+def after_first(env, seed, extra=0):
+    """A `long` episode of `seed` driven by the scripted expert until it turns to the second target (the first is
+    placed), then `extra` steps more: (obs, reset info), or (None, info) if it never turns."""
+    obs, info = env.reset(seed=seed)
+    expert, after = sim.ScriptedExpert(env, seed=seed), None
+    for t in range(env.max_steps):
+        a = expert.act(obs)
+        after = t if after is None and expert.target_index == 1 else after
+        if after is not None and t >= after + extra:
+            return obs, info
+        obs, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            break
+    return None, info
+
+
+@torch.no_grad()
+def subtask_after_first(policy, episodes=100, extra=(0, 8), seed_start=data.EVAL_SEED_START, split="train"):
+    """Does the CoT move on once the first object is placed? On `long` evaluation seeds, the scripted expert places
+    the first target and turns to the second; there, and `extra` steps later (the hand on its way), decode the
+    explicit CoT (as subtask_at_start) and read its Subtask: it names the second target alone ('second'), the first
+    alone ('first': the model does not see that it is placed), or anything else ('other'). Returns {extra: {'first',
+    'second', 'other' as fractions, 'n'}}."""
+    env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT, split=split)
+    out = {}
+    for k in extra:
+        counts = dict.fromkeys(("first", "second", "other"), 0)
+        for i in range(episodes):
+            obs, info = after_first(env, seed_start + i, k)
+            if obs is None:
+                continue
+            task = info["task"]
+            policy.reset(info["instruction"])
+            subtask = policy.query(obs)["cot"].split("BBox")[0]
+            named = [task.names[n] in subtask for n in task.targets]
+            counts["second" if named == [False, True] else "first" if named == [True, False] else "other"] += 1
+        n = sum(counts.values())
+        out[k] = {**{c: v / max(n, 1) for c, v in counts.items()}, "n": n}
+    env.close()
+    return out
+
+
 @torch.no_grad()
 def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, split="train"):
     """`long`: does the readout's current-target box move on to the second object once the first is placed? The
@@ -235,17 +277,10 @@ def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, s
     second, first, nearer, place = [], [], [], []
     centre = lambda b: (np.asarray(b[:2]) + np.asarray(b[2:])) / 2
     for i in range(episodes):
-        obs, info = env.reset(seed=seed_start + i)
-        task, expert = info["task"], sim.ScriptedExpert(env, seed=seed_start + i)
-        for _ in range(env.max_steps):
-            a = expert.act(obs)
-            if expert.target_index == 1:
-                break
-            obs, _, terminated, truncated, _ = env.step(a)
-            if terminated or truncated:
-                break
-        if expert.target_index != 1:
+        obs, info = after_first(env, seed_start + i)
+        if obs is None:
             continue                       # the expert failed its first placement: nothing to ask
+        task = info["task"]
         read, read_place = read_boxes(policy, obs, info["instruction"])
         b1, b2 = env.bbox(task.targets[0]), env.bbox(task.targets[1])
         if policy.dit.cfg.place_box:
@@ -257,6 +292,102 @@ def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, s
     out = {"second": box_scores(second), "first": box_scores(first), "nearer_first": float(np.mean(nearer)),
            "n": len(nearer)}
     return {**out, "place": box_scores(place)} if policy.dit.cfg.place_box else out
+
+
+def current_target(env):
+    """The index of the current target: the first one not yet released in the container (the last when all are)."""
+    task = env.task
+    free = (i for i, n in enumerate(task.targets) if not env.in_container(n) or env.held(n))
+    return next(free, len(task.targets) - 1)
+
+
+def oracle_boxes(env, place=False):
+    """The true (2, 4) boxes of the current target and of the container, for a policy whose DiT reads them
+    (stage3_flow.py --oracle-boxes, a diagnostic). place: the second box is where the current target goes
+    (env.place_bbox), as a --place-box readout reads it."""
+    i = current_target(env)
+    second = env.place_bbox(i) if place else env.bbox(env.task.container)
+    return np.array([env.bbox(env.task.targets[i]), second], np.float32)
+
+
+def oracle_world(env):
+    """The true world label (2, 3) of the current target, for --true-boxes on a world-head DiT
+    (stage3_flow.py --world-head): its centre and where the expert would set it down (data.world_points)."""
+    i = current_target(env)
+    return data.world_points(env.body_pos(env.task.targets[i]), env.place_point(i))
+
+
+READ_PHASES = ("reach 1st", "carry 1st", "reach 2nd", "carry 2nd")
+
+
+class ReadoutWatch:
+    """Wraps a driver (a policy, or ExpertPolicy) for eval.rollout and, every `every` steps, reads what the box and
+    world readouts of `reader` (a --box-head Stage III eval.Policy) make of the observation, against the sim's truth
+    (oracle_boxes, oracle_world), in the phase the episode is in: reaching for its current target or carrying it
+    (held in the fingers). With the reader as its own driver this is the readout at the states the policy reaches in
+    closed loop; with the expert as driver, at the demonstrations' kind of states. Each record: the phase, the centre
+    errors of the target and the place (or container) box in image widths, and for a world head the errors of its
+    target and place points in metres (x, y)."""
+
+    def __init__(self, driver, reader, env, every=4):
+        if reader.dit is None or reader.dit.boxes is None:
+            raise SystemExit("the readout needs a Stage III checkpoint trained with --box-head")
+        self.driver, self.reader, self.env, self.every, self.records = driver, reader, env, every, []
+        self.reads, self.hooks = {}, []
+        for name in ("boxes", "world"):         # what the readouts return, whoever calls them
+            m = getattr(reader.dit, name)
+            if m is not None:
+                self.hooks.append(m.register_forward_hook(
+                    lambda mod, inp, out, name=name: self.reads.__setitem__(name, out[0].detach().numpy())))
+
+    def close(self):
+        for h in self.hooks:
+            h.remove()
+
+    def __getattr__(self, name):
+        return getattr(self.driver, name)
+
+    def reset(self, instruction):
+        self.driver.reset(instruction)
+        if self.reader is not self.driver:
+            self.reader.reset(instruction)
+        self.t = 0
+
+    def act(self, obs):
+        env, self.reads = self.env, {}
+        if self.reader is not self.driver and self.t % self.every == 0:
+            self.reader.query(obs)
+        a = self.driver.act(obs)
+        self.t += 1
+        if "boxes" in self.reads:       # the reader read this observation (its own query, or the one above)
+            i = current_target(env)
+            phase = ("carry " if env.held(env.task.targets[i]) else "reach ") + ("1st" if i == 0 else "2nd")
+            true, read = oracle_boxes(env, place=self.reader.dit.cfg.place_box), self.reads["boxes"].reshape(2, 4)
+            centre = lambda b: (b[..., :2] + b[..., 2:]) / 2
+            err = np.linalg.norm(centre(read) - centre(true), axis=-1)
+            r = {"phase": phase, "target_box": float(err[0]), "place_box": float(err[1])}
+            if "world" in self.reads:
+                w = np.linalg.norm((data.world_metres(self.reads["world"].reshape(2, 3)) -
+                                    data.world_metres(oracle_world(env)))[:, :2], axis=-1)
+                r.update(target_xy=float(w[0]), place_xy=float(w[1]))
+            self.records.append(r)
+        return a
+
+
+FAR = 0.1   # image widths: a target box whose centre is this far off points at something else (objects are ~0.1)
+
+
+def readout_scores(records):
+    """Per phase (READ_PHASES, those that occur): n, the median and 90th percentile of each error of the
+    ReadoutWatch records, and 'far': the share of them whose target box lies more than FAR off (another thing)."""
+    out = {}
+    for phase in READ_PHASES:
+        rs = [r for r in records if r["phase"] == phase]
+        if rs:
+            out[phase] = {"n": len(rs), "far": float(np.mean([r["target_box"] > FAR for r in rs]))} | \
+                {k: (float(np.median([r[k] for r in rs])), float(np.percentile([r[k] for r in rs], 90)))
+                 for k in rs[0] if k != "phase"}
+    return out
 
 
 class ReleaseWatch:

@@ -28,9 +28,11 @@ import torch
 
 import data
 import sim
-from diagnostics import (ExpertPolicy, ReleaseWatch, action_reliance, attention_png, bbox_at_start, bbox_attention,
-                         bench_model, collect_latents, effective_rank, frame_strip, latent_figure, place_gain_report,
-                         readout_after_first, readout_at_start, release_scores, subtask_at_start, write_png)
+from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_reliance, attention_png, bbox_at_start,
+                         bbox_attention, bench_model, collect_latents, current_target, effective_rank, frame_strip,
+                         latent_figure, oracle_boxes, oracle_world, place_gain_report, readout_after_first,
+                         readout_at_start, readout_scores, release_scores, subtask_after_first, subtask_at_start,
+                         write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -223,29 +225,6 @@ IDLE_STEPS, IDLE_RANGE = 40, 0.02   # "idle hand": over the last 40 steps of a f
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
 
-def current_target(env):
-    """The index of the current target: the first one not yet released in the container (the last when all are)."""
-    task = env.task
-    free = (i for i, n in enumerate(task.targets) if not env.in_container(n) or env.held(n))
-    return next(free, len(task.targets) - 1)
-
-
-def oracle_boxes(env, place=False):
-    """The true (2, 4) boxes of the current target and of the container, for a policy whose DiT reads them
-    (stage3_flow.py --oracle-boxes, a diagnostic). place: the second box is where the current target goes
-    (env.place_bbox), as a --place-box readout reads it."""
-    i = current_target(env)
-    second = env.place_bbox(i) if place else env.bbox(env.task.container)
-    return np.array([env.bbox(env.task.targets[i]), second], np.float32)
-
-
-def oracle_world(env):
-    """The true world label (2, 3) of the current target, for --true-boxes on a world-head DiT
-    (stage3_flow.py --world-head): its centre and where the expert would set it down (data.world_points)."""
-    i = current_target(env)
-    return data.world_points(env.body_pos(env.task.targets[i]), env.place_point(i))
-
-
 def rollout(policy, env, seed, perturb=None, frames_every=0):
     """One episode; returns (success, steps, frames, task, marks). marks: how far the targets got, from the ground
     truth: 'reached' (the end effector came within GRASP_TOL of the first target: where the expert's grasp holds
@@ -351,6 +330,20 @@ def placements(policy, episodes=100, seed_start=None, split="train"):
     wins = sum(rollout(watch, env, seed_start + i)[0] for i in range(episodes))
     env.close()
     return {"k": wins, "n": episodes, "releases": release_scores(watch.releases)}
+
+
+def readout_in_loop(ckpt, driver="policy", suite="long", episodes=50, seed_start=None, split="train"):
+    """How right the box (and world) readouts of a --box-head Stage III ckpt are at the states an episode reaches,
+    per phase (diagnostics.ReadoutWatch): driver "policy" lets the policy act on its own readouts (closed loop),
+    "expert" lets the scripted expert act and only reads. Returns {"scores": readout_scores, "k": successes, "n"}."""
+    reader, env = Policy(ckpt), sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split)
+    watch = ReadoutWatch(reader if driver == "policy" else ExpertPolicy(env), reader, env,
+                         every=reader.exec_horizon)
+    start = data.EVAL_SEED_START if seed_start is None else seed_start
+    k = sum(rollout(watch, env, start + i)[0] for i in range(episodes))
+    watch.close()
+    env.close()
+    return {"scores": readout_scores(watch.records), "k": int(k), "n": episodes}
 
 
 def collect_takeovers(ckpt, suite, episodes, out, seed=0):
@@ -797,6 +790,9 @@ class Args:
     """for a --box-head Stage III --ckpt: its box readout at t = 0 on --episodes seeds of --suite, the demonstrations'
     layouts (seeds from 0) against unseen ones (the evaluation seeds); with --suite long also once the first object
     is placed"""
+    readout_loop: bool = False
+    """for a --box-head Stage III --ckpt: its readouts' errors per phase on --episodes evaluation seeds of --suite,
+    while the scripted expert acts and while the policy acts on them itself (closed loop; eval.readout_in_loop)"""
     grounding: bool = False
     """for a Stage I --ckpt: image reliance per loss on --data, and on --episodes evaluation seeds of --suite the t = 0
     BBox IoU and which target the t = 0 Subtask names"""
@@ -851,6 +847,11 @@ def main(argv=None):
         v = subtask_at_start(explicit, args.suite, args.episodes, args.split)
         print(f"t = 0 Subtask names the first target in {100 * v['first']:.0f}%, the second in "
               f"{100 * v['second']:.0f}%, something else in {100 * v['other']:.0f}% (n = {v['n']})")
+        if args.suite == "long":
+            for k, v in subtask_after_first(explicit, args.episodes, split=args.split).items():
+                print(f"the expert has placed the first target (+{k} steps): the Subtask names the second in "
+                      f"{100 * v['second']:.0f}%, the first again in {100 * v['first']:.0f}%, something else in "
+                      f"{100 * v['other']:.0f}% (n = {v['n']})")
         return
     if args.box_readout:
         policy, res = Policy(args.ckpt), {}
@@ -867,6 +868,18 @@ def main(argv=None):
             if "place" in r:
                 print(f"  and its place box (where the second object goes) has IoU {r['place']['iou']:.3f}, centre "
                       f"error {r['place']['centre_err']:.3f}")
+        return res
+    if args.readout_loop:
+        res = {}
+        for driver in ("expert", "policy"):
+            r = res[driver] = readout_in_loop(args.ckpt, driver, args.suite, args.episodes,
+                                              data.EVAL_SEED_START + args.seed, args.split)
+            print(f"{args.ckpt} readouts while the {driver} acts ({r['k']}/{r['n']} successes); median (90th "
+                  f"percentile) centre errors of the boxes in image widths, of the world points in cm (x, y):")
+            for phase, v in r["scores"].items():
+                errs = [(k, mp, 100 if k.endswith("_xy") else 1) for k, mp in v.items() if k not in ("n", "far")]
+                print(f"  {phase:9s} n {v['n']:5d}, target box off by > {FAR}: {100 * v['far']:3.0f}%; " +
+                      ", ".join(f"{k} {s * m:.3f} ({s * p:.3f})" for k, (m, p), s in errs))
         return res
     if args.place_gain:
         path = next((p for p in args.data.split(",") if "long" in os.path.basename(p)), args.data)

@@ -97,6 +97,9 @@ class Args(TrainArgs):
     """the first of every 4 grounding samples is the fresh scene's own task instead of a question: its instruction,
     then the Subtask and BBox of its first target, and the grounding head's maps of it and its container, with the
     gripper anywhere (--no-qa-task: questions only)"""
+    qa_placed: float = 0.0
+    """with --qa-task: the share of the fresh scenes that are `long` ones with the first target already in the
+    container, whose task sample names the second (data.GroundingQuestions' placed; 0: off; README, fifteenth round)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -445,8 +448,8 @@ def main(argv=None):
                                     film=args.film)).to(device)
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
-    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task) \
-        if args.qa_batch else None
+    questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,
+                                        placed=args.qa_placed) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)

@@ -442,6 +442,24 @@ def test_grounding_task_samples_ground_the_instruction_itself_with_the_gripper_a
     assert not (plain["role"] == 1).any()                                  # task=False: questions only
 
 
+def test_grounding_batches_with_placed_scenes_name_the_second_target_once_the_first_is_in(single):
+    """GroundingQuestions(task=True, placed=1): every scene of batch() is a `long` one whose first target already lies
+    in the container, and its task sample names the second target; placed=0 leaves the batches as they were."""
+    tok, _ = data.build_tokenizers(single)
+    g = data.GroundingQuestions(tok, seed=0, task=True, placed=1.0)
+    for _ in range(3):
+        b = g.batch(4, per_scene=4)                                  # one scene: g.envs["long"] holds it now
+        env = g.envs["long"]
+        task = env.task
+        assert env.in_container(task.targets[0]) and not env.in_container(task.targets[1])
+        text = tok.decode(b["tokens"][0][b["cot_mask"][0]])
+        assert text.startswith(f"Subtask: reach toward the {task.names[task.targets[1]]}."), text
+        assert np.allclose(b["boxes"][0, 0].numpy(), env.bbox(task.targets[1]), atol=1e-6)
+    plain, off = (data.GroundingQuestions(tok, seed=0, task=True, **kw).batch(8, per_scene=4)
+                  for kw in ({}, {"placed": 0.0}))
+    assert all(plain[k].equal(off[k]) for k in ("instr", "tokens", "image", "boxes"))
+
+
 def test_task_samples_put_the_stage3_tail_after_each_fresh_scenes_task(single):
     """GroundingQuestions.task_samples(n, stage3_tail): n fresh scenes, each its own task's prompt followed by exactly
     the latent block that SequenceDataset(mode="stage3") writes (no CoT, no action target), with the boxes of the

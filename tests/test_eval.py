@@ -406,3 +406,75 @@ def test_place_gain_tells_a_dit_that_steers_by_the_place_point_from_one_that_doe
         assert 0.3 < follows[k]["expert"] <= 1.0
     with pytest.raises(ValueError, match="place box"):
         dg.place_gain(SimpleNamespace(dit=None), d)
+
+
+def test_readout_watch_scores_the_readouts_against_the_sim_in_each_phase():
+    """diagnostics.ReadoutWatch: while a driver acts, every 4th step it reads the reader's box and world readouts
+    (whatever calls them) against the sim's truth, labelled by phase. A readout that returns the truth scores 0, one
+    moved 0.15 image widths (and 3 cm) scores exactly that and counts as pointing elsewhere ('far'), and the expert's
+    `long` episode passes through the four phases in order."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import sim
+    env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT)
+
+    class Truth(torch.nn.Module):        # a readout that knows the sim's values, plus an offset
+        def __init__(self, fn, off):
+            super().__init__()
+            self.fn, self.off = fn, off
+
+        def forward(self, cond, pad):
+            return torch.as_tensor(self.fn(env) + self.off, dtype=torch.float32).reshape(1, -1)
+
+    def reader(dx):
+        d = dg.data.world_points(np.zeros(3), np.zeros(3))        # 2 cm in the normalised frame, per axis
+        dw = dg.data.world_points(np.full(3, 0.02), np.full(3, 0.02)) - d
+        dit = SimpleNamespace(boxes=Truth(lambda e: dg.oracle_boxes(e, place=True), np.array([dx, 0, dx, 0])),
+                              world=Truth(dg.oracle_world, dx * 10 * dw * np.array([1, 0, 0])),
+                              cfg=SimpleNamespace(place_box=True))
+        return SimpleNamespace(dit=dit, reset=lambda instruction: None,
+                               query=lambda obs: (dit.boxes(None, None), dit.world(None, None)))
+
+    for dx in (0.0, 0.15):
+        watch = dg.ReadoutWatch(_ExpertPolicy(env), reader(dx), env)
+        ok, steps, *_ = ev.rollout(watch, env, ev.data.EVAL_SEED_START)
+        phases = [r["phase"] for r in watch.records]
+        assert ok and len(phases) == (steps + 3) // 4
+        assert list(dict.fromkeys(phases)) == list(dg.READ_PHASES), phases       # each phase, in order
+        for r in watch.records:
+            assert np.allclose([r["target_box"], r["place_box"]], dx, atol=1e-5), r
+            assert np.allclose([r["target_xy"], r["place_xy"]], 0.2 * dx, atol=1e-5), r
+        scores = dg.readout_scores(watch.records)
+        assert set(scores) == set(dg.READ_PHASES) and sum(v["n"] for v in scores.values()) == len(phases)
+        assert np.isclose(scores["carry 2nd"]["target_box"][0], dx, atol=1e-5)
+        assert all(v["far"] == (dx > dg.FAR) for v in scores.values())
+    env.close()
+
+
+def test_subtask_after_first_reads_whether_the_cot_moves_on_to_the_second_target():
+    """diagnostics.subtask_after_first: the expert places the first target of `long`, then the CoT's Subtask is read;
+    a model that names the second object scores 'second' 1, one that names the first again 'first' 1, and the
+    observation it reads has the first target in the container (after_first)."""
+    import sim
+    env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT)
+    obs, info = dg.after_first(env, ev.data.EVAL_SEED_START, extra=8)
+    assert obs is not None and env.in_container(info["task"].targets[0])
+    env.close()
+
+    class Names:            # whatever it sees, names the k-th object of its instruction (0: the first target)
+        def __init__(self, k):
+            self.k = k
+
+        def reset(self, instruction):
+            named = sorted((instruction.find(n), n) for n in ev.data.THING_NAMES
+                           if n in instruction and n.split()[-1] in ("cube", "cylinder"))
+            self.name = named[self.k][1]
+
+        def query(self, obs):
+            return {"cot": f"Subtask: reach toward the {self.name}. BBox: []"}
+
+    for k, name in ((1, "second"), (0, "first")):
+        res = dg.subtask_after_first(Names(k), episodes=1, extra=(0, 4))
+        assert all(v[name] == 1.0 and v["n"] == 1 for v in res.values()), res
