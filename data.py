@@ -410,7 +410,7 @@ class GroundingQuestions:
     {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
     itself, not only a question, is grounded where the gripper tells nothing."""
 
-    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0, pairs=0.0):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
         task: the first sample of every scene is the scene's own task (see above), the rest are questions.
@@ -418,63 +418,81 @@ class GroundingQuestions:
         container's (SequenceDataset's place_box).
         placed: with task, the share of batch()'s scenes that are `long` ones with the first target already in the
         container (scene(placed=True)), whose task sample names the second target: the demonstrations show that turn
-        only with the hand just back from the container, which tells it (README, fifteenth round)."""
-        self.tok, self.horizon, self.task, self.place_box, self.placed = tok, horizon, task, place_box, placed
+        only with the hand just back from the container, which tells it (README, fifteenth round).
+        pairs: with task, the share of batch()'s scenes that are minimal pairs (scene(pair=True))."""
+        self.tok, self.horizon, self.task, self.place_box = tok, horizon, task, place_box
+        self.placed, self.pairs = placed, pairs
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
         self.next_seed = QA_SEED_START + QA_BLOCK * block
 
-    def scene(self, n_questions, placed=False):
+    def scene(self, n_questions, placed=False, pair=False):
         """One fresh scene and up to n_questions samples about different things in it. placed: a `long` scene whose
         first target already rests in the container, where the expert puts it, so that the task sample is about the
-        second target."""
-        env = self.envs["long" if placed else "single" if self.rng.random() < 0.5 else "long"]
+        second target. pair: a `long` scene twice, first as it is and then with its first target placed, the hand
+        and everything else unmoved: two task samples, one naming the first target and one the second, that only
+        the first target's place tells apart (a minimal pair); the questions are about the placed scene."""
+        env = self.envs["long" if placed or pair else "single" if self.rng.random() < 0.5 else "long"]
         assert self.next_seed < EVAL_SEED_START
         _, info = env.reset(seed=self.next_seed)
         self.next_seed += 1
         task = info["task"]
-        if placed:           # the first target's slot (sim.slot_offset), a little off, as the expert leaves it
+
+        def place_first():   # the first target's slot (sim.slot_offset), a little off, as the expert leaves it
             c, kind = env.body_pos(task.container), task.kind(task.container)
             x, y = c[:2] + sim.slot_offset(2, 0, np.zeros(2)) + self.rng.uniform(-0.008, 0.008, 2)
             env.place(task.targets[0], [x, y, c[2] + sim.BASE_TOP[kind] + sim.HALF], self.rng.uniform(0, np.pi))
+            sim.mujoco.mj_forward(env.model, env.data)
+
+        if placed and not pair:
+            place_first()
         env.data.qpos[:3] = self.rng.uniform([-0.18, -0.15, 0.05], [0.18, 0.15, 0.2])   # unrelated to the question
         sim.mujoco.mj_forward(env.model, env.data)
-        image = env.render()
         state = normalize_state(np.append(env.ee_pos(), env.gripper_opening()))
 
-        def sample(prefix, parts, boxes, world=NO_WORLD):   # parts: [(ids, role)], all of them CoT text
+        def sample(image, prefix, parts, boxes, world=NO_WORLD):   # parts: [(ids, role)], all of them CoT text
             ids = [i for p, _ in parts for i in p]
             return {"prefix": prefix, "tokens": ids, "types": [TEXT] * len(ids), "cot_mask": [True] * len(ids),
                     "act_mask": [False] * len(ids), "role": [r for p, r in parts for _ in p], "image": image,
                     "image_next": image, "state": state, "actions": np.zeros((self.horizon, 4), np.float32),
                     "boxes": np.stack(boxes).astype(np.float32), "world": world}
 
-        out = []
-        if self.task and n_questions > 0:
+        def task_sample(image, k):
             # the task itself, as a demonstration's first frame would write it, but with the gripper anywhere: the
-            # Subtask and BBox of the first target (the Reasoning is about a motion there is none of), or of the
-            # second once the first is placed
-            obj, cont = task.targets[1 if placed else 0], task.container
+            # Subtask and BBox of target k, the first, or the second once the first is placed (the Reasoning is
+            # about a motion there is none of)
+            obj, cont = task.targets[k], task.container
             subtask = f"Subtask: {subtask_text('reach', task.names[obj], task.names[cont])}."
-            out.append(sample(prompt_ids(self.tok, task.instruction),
-                              [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
-                              [env.bbox(obj), env.place_bbox(1 if placed else 0) if self.place_box
-                               else env.bbox(cont)],
-                              world_points(env.body_pos(obj), env.place_point(1 if placed else 0))))
+            return sample(image, prompt_ids(self.tok, task.instruction),
+                          [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
+                          [env.bbox(obj), env.place_bbox(k) if self.place_box else env.bbox(cont)],
+                          world_points(env.body_pos(obj), env.place_point(k)))
+
+        out = []
+        if pair and self.task and n_questions > 1:
+            out.append(task_sample(env.render(), 0))
+            place_first()
+            placed = True
+        image = env.render()
+        if self.task and n_questions > len(out):
+            out.append(task_sample(image, 1 if placed else 0))
         for name in self.rng.permutation(list(task.names))[:n_questions - len(out)]:
             question = QUESTIONS[self.rng.integers(len(QUESTIONS))].format(task.names[name])
             box = env.bbox(name)
             # the grounding head's maps: the asked thing in the first, nothing in the container's
             answer = self.tok.encode(bbox_text(box)) + [self.tok.eos_id]
-            out.append(sample(prompt_ids(self.tok, question), [(answer, 2)], [box, np.zeros(4)]))
+            out.append(sample(image, prompt_ids(self.tok, question), [(answer, 2)], [box, np.zeros(4)]))
         return out
 
     def batch(self, n, per_scene=4):
         """n questions, per_scene of them about each scene (a scene costs about 8 ms to set up and render)."""
         samples = []
         while len(samples) < n:
-            placed = bool(self.task and self.placed) and self.rng.random() < self.placed
-            samples += self.scene(min(per_scene, n - len(samples)), placed=placed)
+            placed = pair = False
+            if self.task and (self.placed or self.pairs):
+                u = self.rng.random()
+                placed, pair = u < self.placed, self.placed <= u < self.placed + self.pairs
+            samples += self.scene(min(per_scene, n - len(samples)), placed=placed, pair=pair)
         return collate(samples, self.tok.pad_id)
 
     def task_samples(self, n, tail, placed=0.0):

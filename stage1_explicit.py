@@ -100,6 +100,9 @@ class Args(TrainArgs):
     qa_placed: float = 0.0
     """with --qa-task: the share of the fresh scenes that are `long` ones with the first target already in the
     container, whose task sample names the second (data.GroundingQuestions' placed; 0: off; README, fifteenth round)"""
+    qa_pairs: float = 0.0
+    """with --qa-task: the share of the fresh scenes that are minimal pairs, a `long` scene as it is and with its first
+    target placed, the one task sample naming the first target and the other the second (0: off)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -449,7 +452,7 @@ def main(argv=None):
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,
-                                        placed=args.qa_placed) if args.qa_batch else None
+                                        placed=args.qa_placed, pairs=args.qa_pairs) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)

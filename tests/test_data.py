@@ -456,8 +456,29 @@ def test_grounding_batches_with_placed_scenes_name_the_second_target_once_the_fi
         assert text.startswith(f"Subtask: reach toward the {task.names[task.targets[1]]}."), text
         assert np.allclose(b["boxes"][0, 0].numpy(), env.bbox(task.targets[1]), atol=1e-6)
     plain, off = (data.GroundingQuestions(tok, seed=0, task=True, **kw).batch(8, per_scene=4)
-                  for kw in ({}, {"placed": 0.0}))
+                  for kw in ({}, {"placed": 0.0, "pairs": 0.0}))
     assert all(plain[k].equal(off[k]) for k in ("instr", "tokens", "image", "boxes"))
+
+
+def test_minimal_pairs_differ_only_in_where_the_first_target_lies(single):
+    """GroundingQuestions(task=True, pairs=1): each scene gives two task samples with the same instruction, hand and
+    layout, the first with the first target where the layout put it and naming it, the second with it placed in the
+    container and naming the second target; the images differ, and only around the first target's two places."""
+    tok, _ = data.build_tokenizers(single)
+    g = data.GroundingQuestions(tok, seed=0, task=True, pairs=1.0)
+    b = g.batch(4, per_scene=4)
+    env, task = g.envs["long"], g.envs["long"].task
+    names = [tok.decode(b["tokens"][i][b["cot_mask"][i]]).split(".")[0] for i in (0, 1)]
+    assert names == [f"Subtask: reach toward the {task.names[t]}" for t in task.targets], names
+    assert b["instr"][0].equal(b["instr"][1]) and b["state"][0].equal(b["state"][1])
+    assert env.in_container(task.targets[0]) and b["image"][1].equal(b["image"][2])   # the questions: placed scene
+    moved = (b["image"][0] != b["image"][1]).any(-1).numpy()                          # (H, W) changed pixels
+    first, now = np.array(task.layout[task.targets[0]][:2]), env.body_pos(task.targets[0])[:2]
+    assert 0 < moved.sum() < 0.1 * moved.size
+    rows, cols = np.nonzero(moved)
+    uv = np.stack([cols, rows], 1) / moved.shape[0]                                   # image (x, y) in [0, 1]
+    ends = [env.project(np.array([[*p, 0.0]]))[0] / env.image_size for p in (first, now)]
+    assert all(min(np.linalg.norm(q - e) for e in ends) < 0.15 for q in uv)          # near where it was or is
 
 
 def test_task_samples_put_the_stage3_tail_after_each_fresh_scenes_task(single):
