@@ -224,6 +224,14 @@ def read_boxes(policy, obs, instruction):
     return policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)))[0].view(2, 4).numpy()
 
 
+def named_target(task, cot):
+    """Which target a decoded CoT's Subtask names: the first alone ('first'), the second alone ('second', in `long`),
+    or anything else ('other': a mix such as the first's colour with the second's shape, a distractor, nothing)."""
+    subtask = cot.split("BBox")[0]
+    named = [task.names[n] in subtask for n in task.targets]
+    return "first" if named == [True] + [False] * (len(named) - 1) else "second" if named == [False, True] else "other"
+
+
 def after_first(env, seed, extra=0):
     """A `long` episode of `seed` driven by the scripted expert until it turns to the second target (the first is
     placed), then `extra` steps more: (obs, reset info), or (None, info) if it never turns."""
@@ -257,9 +265,7 @@ def subtask_after_first(policy, episodes=100, extra=(0, 8), seed_start=data.EVAL
                 continue
             task = info["task"]
             policy.reset(info["instruction"])
-            subtask = policy.query(obs)["cot"].split("BBox")[0]
-            named = [task.names[n] in subtask for n in task.targets]
-            counts["second" if named == [False, True] else "first" if named == [True, False] else "other"] += 1
+            counts[named_target(task, policy.query(obs)["cot"])] += 1
         n = sum(counts.values())
         out[k] = {**{c: v / max(n, 1) for c, v in counts.items()}, "n": n}
     env.close()
@@ -475,10 +481,7 @@ def subtask_at_start(policy, suite="long", episodes=100, split="train"):
         obs, info = env.reset(seed=data.EVAL_SEED_START + i)
         task = info["task"]
         policy.reset(info["instruction"])
-        subtask = policy.query(obs)["cot"].split("BBox")[0]
-        named = [task.names[n] in subtask for n in task.targets]
-        counts["first" if named == [True] + [False] * (len(named) - 1) else
-               "second" if named == [False, True] else "other"] += 1
+        counts[named_target(task, policy.query(obs)["cot"])] += 1
     env.close()
     return {**{k: v / episodes for k, v in counts.items()}, "n": episodes}
 

@@ -29,7 +29,7 @@ import torch
 import data
 import sim
 from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_reliance, attention_png, bbox_at_start,
-                         bbox_attention, bench_model, collect_latents, current_target, effective_rank, frame_strip,
+                         bbox_attention, bench_model, collect_latents, effective_rank, frame_strip,
                          latent_figure, oracle_boxes, oracle_world, place_gain_report, readout_after_first,
                          readout_at_start, readout_scores, release_scores, subtask_after_first, subtask_at_start,
                          write_png)
