@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 import sim
-from model import ACT, IMG_NEXT, PAD, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
+from model import ACT, IMG_NEXT, MAX_MEMORY, PAD, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
 
 FORMAT_VERSION = 2          # 2: BBox as location words
 EVAL_SEED_START = 1_000_000
@@ -268,6 +268,56 @@ PHASE_TO_SEGMENT = {"reach": "reach", "descend": "reach", "close": "grasp", "lif
                     "lower": "carry", "open": "release", "retreat": "retreat"}
 
 
+class ReleaseMemory:
+    """The one memory a policy may keep (stage3_flow.py --memory; not in the paper, whose policy acts on the current
+    frame alone): how many times so far its hand has held something and let it go. It is counted from the robot's
+    own measurements and commands only: the fingers told to close HOLD_STEPS steps running and still at least
+    HOLD_LEVEL open rest on something (an object holds them at about 0.66; closed on nothing they reach 0 in 3
+    steps), and the hand has let it go once the fingers are open again (OPEN_LEVEL) after an open command. Nothing
+    of the sim's truth goes in, so a policy counts in closed loop exactly as the demonstrations are labelled (it also
+    counts an object dropped outside the container). The VLM does not see whether the first object of `long` lies
+    in the container (README, fifteenth round); this count tells which of the named targets is current.
+
+    Per step: observe(opening) -> the count that this step's query reads; then command(close) with the step's
+    gripper command."""
+
+    def __init__(self):
+        self.count, self.closed_for, self.holding, self.letting_go, self.opening = 0, 0, False, False, 1.0
+
+    def observe(self, opening):
+        self.opening = float(opening)
+        if self.letting_go and self.opening >= OPEN_LEVEL:
+            self.count, self.letting_go = self.count + 1, False
+        return min(self.count, MAX_MEMORY)
+
+    def command(self, close):
+        if close:
+            self.closed_for += 1
+            self.holding = self.holding or (self.closed_for >= HOLD_STEPS and self.opening >= HOLD_LEVEL)
+        else:
+            self.letting_go = self.letting_go or self.holding
+            self.closed_for, self.holding = 0, False
+
+
+HOLD_STEPS, HOLD_LEVEL = 4, 0.3
+
+
+def releases(opening, close_cmd):
+    """ReleaseMemory's count at every step of one episode: opening (T,) measured, close_cmd (T,) bool -> (T,) int."""
+    mem, out = ReleaseMemory(), np.zeros(len(opening), np.int64)
+    for t, (o, c) in enumerate(zip(opening, close_cmd)):
+        out[t] = mem.observe(o)
+        mem.command(bool(c))
+    return out
+
+
+def release_counts(d):
+    """releases() of every episode of a loaded dataset, concatenated: (T,) int."""
+    s = d["episode_starts"]
+    return np.concatenate([releases(d["states"][a:b, 3], d["actions"][a:b, 3] > 0) for a, b in zip(s[:-1], s[1:])]
+                          + [np.zeros(0, np.int64)])
+
+
 def expert_segments(phases, expert_target, n_targets):
     return np.array([("reach" if p == "retreat" and k < n_targets - 1 else PHASE_TO_SEGMENT[p])
                      for p, k in zip(phases, expert_target)])
@@ -371,13 +421,15 @@ def action_chunks(actions, episode_starts, horizon=HORIZON):
     return out
 
 
-def prompt_text(instruction):
-    return instruction + " @ "
+def prompt_text(instruction, memory=0):
+    """instruction " @ ", with " #k" before the " @ " once the hand has let go of k things (a model trained with
+    --memory-prompt: ReleaseMemory's count, which the VLM and its FiLM encoder then read; not in the paper)."""
+    return instruction + (f" #{memory}" if memory else "") + " @ "
 
 
-def prompt_ids(tok, instruction):
-    """[BOS] instruction " @ ": the part before the CoT, the same in every stage."""
-    return [tok.bos_id] + tok.encode(prompt_text(instruction))
+def prompt_ids(tok, instruction, memory=0):
+    """[BOS] instruction " @ ": the part before the CoT, the same in every stage (with a memory: prompt_text)."""
+    return [tok.bos_id] + tok.encode(prompt_text(instruction, memory))
 
 
 ACTION_TEXT = " Action:"
@@ -410,7 +462,8 @@ class GroundingQuestions:
     {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
     itself, not only a question, is grounded where the gripper tells nothing."""
 
-    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0, pairs=0.0):
+    def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0, pairs=0.0,
+                 memory_prompt=False):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
         task: the first sample of every scene is the scene's own task (see above), the rest are questions.
@@ -419,8 +472,11 @@ class GroundingQuestions:
         placed: with task, the share of batch()'s scenes that are `long` ones with the first target already in the
         container (scene(placed=True)), whose task sample names the second target: the demonstrations show that turn
         only with the hand just back from the container, which tells it (README, fifteenth round).
-        pairs: with task, the share of batch()'s scenes that are minimal pairs (scene(pair=True))."""
+        pairs: with task, the share of batch()'s scenes that are minimal pairs (scene(pair=True)).
+        memory_prompt: a task sample's prompt says that the hand has let go of one thing once the first target is
+        placed (prompt_text), as the demonstrations' prompts do for a --memory-prompt model."""
         self.tok, self.horizon, self.task, self.place_box = tok, horizon, task, place_box
+        self.memory_prompt = memory_prompt
         self.placed, self.pairs = placed, pairs
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
@@ -463,10 +519,11 @@ class GroundingQuestions:
             # about a motion there is none of)
             obj, cont = task.targets[k], task.container
             subtask = f"Subtask: {subtask_text('reach', task.names[obj], task.names[cont])}."
-            return sample(image, prompt_ids(self.tok, task.instruction),
-                          [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
-                          [env.bbox(obj), env.place_bbox(k) if self.place_box else env.bbox(cont)],
-                          world_points(env.body_pos(obj), env.place_point(k)))
+            return {**sample(image, prompt_ids(self.tok, task.instruction, k if self.memory_prompt else 0),
+                             [(self.tok.encode(subtask), 1), (self.tok.encode(" " + bbox_text(env.bbox(obj))), 2)],
+                             [env.bbox(obj), env.place_bbox(k) if self.place_box else env.bbox(cont)],
+                             world_points(env.body_pos(obj), env.place_point(k))),
+                    "memory": k}      # the first target placed: the hand has held and let go one thing
 
         out = []
         if pair and self.task and n_questions > 1:
@@ -502,6 +559,16 @@ class GroundingQuestions:
         fraction `placed` of them are `long` scenes with the first target already placed (scene(placed=True))."""
         assert self.task, "task_samples needs GroundingQuestions(task=True)"
         return [{**self.scene(1, placed=bool(placed) and self.rng.random() < placed)[0], **tail} for _ in range(n)]
+
+
+def current_after_release(d, memory):
+    """The dataset d with its current target (segment_target, and the BBox label of it) moved on to the next target
+    as soon as ReleaseMemory has counted the last one let go (memory, per step), not only once the release segment
+    ends a few steps later: a readout that reads the count (stage3_flow.py --memory) is then never taught the first
+    target's box with a count of 1."""
+    n_targets = (~np.isnan(d["object_pos"][:, :, 0])).sum(1)
+    k = np.maximum(d["segment_target"], np.minimum(memory, n_targets - 1))
+    return {**d, "segment_target": k, "bbox": np.round(d["object_bboxes"][np.arange(len(k)), k], 4)}
 
 
 def _slots(d):
@@ -628,7 +695,7 @@ class SequenceDataset:
     """
 
     def __init__(self, d, tok, fast, mode="stage1", img_next=None, actions=None, future="next", horizon=HORIZON,
-                 episodes=None, place_box=False):
+                 episodes=None, place_box=False, memory_prompt=False, memory_targets=False):
         if future not in ("next", "chunk_end"):
             raise ValueError(f"future {future!r}: use 'next' or 'chunk_end'")
         self.n_think, self.explicit = _parse_mode(mode)
@@ -636,10 +703,12 @@ class SequenceDataset:
         self.img_next = (mode != "nocot") if img_next is None else bool(img_next)
         self.actions = (mode != "stage3") if actions is None else bool(actions)
         self.data, self.images = d, d["images"]
-        self.bbox, self.container_bbox = d["bbox"], d["container_bbox"]   # what the grounding head must find
+        self.memory = release_counts(d)          # what a --memory DiT reads: the hand's releases so far
+        labels = current_after_release(d, self.memory) if memory_targets else d
+        self.bbox, self.container_bbox = labels["bbox"], d["container_bbox"]   # what the grounding head must find
         if place_box:          # the "boxes" label's second box: where the target goes, not the whole container
-            self.container_bbox = place_bboxes(d)
-        self.world = place_points(d)       # the DiT's world readout's label (stage3_flow.py --world-head)
+            self.container_bbox = place_bboxes(labels)
+        self.world = place_points(labels)  # the DiT's world readout's label (stage3_flow.py --world-head)
         self.steer = steer_frames(d, horizon)    # chunks stage3_flow.py --place-shift may relabel
         keep = np.ones(len(d["seeds"]), bool) if episodes is None else np.isin(np.arange(len(d["seeds"])), episodes)
         self.index = np.flatnonzero(keep[d["episode"]])                    # global step of each sample
@@ -651,6 +720,8 @@ class SequenceDataset:
         self.states = normalize_state(d["states"])
         self.chunks = fast.normalize(action_chunks(d["actions"], d["episode_starts"], horizon))   # (T, H, 4)
         self.prefix = [prompt_ids(tok, s) for s in d["instructions"]]
+        self.memory_prompt = memory_prompt     # the prompt also says how many things the hand has let go
+        self.prefixes = {}
         cache = {}   # many steps share a sentence: encode each distinct one once
         for part in part_texts(d):
             for s in np.unique(part):
@@ -688,11 +759,19 @@ class SequenceDataset:
             add(self.fast_ids[t] + [tok.eos_id], ACT, is_act=True)
         if self.explicit and end_of_cot < len(ids):
             cot[end_of_cot] = True
-        return {"prefix": self.prefix[self.episode[t]], "tokens": ids, "types": types, "cot_mask": cot,
+        return {"prefix": self.prompt(t), "tokens": ids, "types": types, "cot_mask": cot,
                 "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
                 "state": self.states[t], "actions": self.chunks[t],
                 "boxes": np.stack([self.bbox[t], self.container_bbox[t]]).astype(np.float32), "world": self.world[t],
-                "steer": bool(self.steer[t])}
+                "steer": bool(self.steer[t]), "memory": int(self.memory[t])}
+
+    def prompt(self, t):
+        e, m = self.episode[t], int(self.memory[t]) if self.memory_prompt else 0
+        if m == 0:
+            return self.prefix[e]
+        if (e, m) not in self.prefixes:
+            self.prefixes[e, m] = prompt_ids(self.tok, self.data["instructions"][e], m)
+        return self.prefixes[e, m]
 
     def batch(self, idx):
         return collate([self[int(i)] for i in idx], self.tok.pad_id)
@@ -726,7 +805,8 @@ def collate(samples, pad_id=0):
             "image_next": stack("image_next"), "state": stack("state"), "actions": stack("actions"),
             "boxes": stack("boxes"),
             "world": torch.from_numpy(np.stack([s.get("world", NO_WORLD) for s in samples])),
-            "steer": torch.tensor([s.get("steer", False) for s in samples])}
+            "steer": torch.tensor([s.get("steer", False) for s in samples]),
+            "memory": torch.tensor([s.get("memory", 0) for s in samples], dtype=torch.long)}
 
 
 NO_WORLD = np.zeros((2, 3), np.float32)   # the world label of a sample without one (a grounding question)

@@ -55,7 +55,7 @@ def action_reliance(ck, dataset, n=256, seed=0):
     def loss(batch, state):
         torch.manual_seed(seed)
         cond, pad = dit_condition(model, batch)
-        return flow_matching_loss(dit, batch["actions"], state, cond, pad).item()
+        return flow_matching_loss(dit, batch["actions"], state, cond, pad, memory=batch["memory"]).item()
     state = dit_state(b, dit)
     return {"own": loss(b, state), "shuffled images": loss(shuffle_images(b, seed), state),
             "shuffled DiT state": loss(b, state[perm])}
@@ -96,7 +96,7 @@ def place_gain(policy, dataset, n=64, shift=0.02, seed=0, without_vlm=False):
         cond = cond * 0 if without_vlm else cond
         zero = torch.zeros_like(b["actions"])
         boxes, world = b["boxes"].flatten(1), b["world"].flatten(1) if dit.world is not None else None
-        base = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=boxes, world=world)[:, 0]
+        base = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=boxes, world=world, memory=b["memory"])[:, 0]
         place = data.world_metres(b["world"][:, 1].numpy())
         rec = fast.unnormalize(b["actions"][:, 0].numpy())                           # the expert's first actions
         gains, expert = [], []
@@ -104,7 +104,7 @@ def place_gain(policy, dataset, n=64, shift=0.02, seed=0, without_vlm=False):
             delta = np.zeros((len(place), 3))
             delta[:, axis] = shift
             moved, w = move_place(env, boxes, world, place, delta)
-            a = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=moved, world=w)[:, 0]
+            a = dit.sample(zero, b["state"], cond, pad, steps=1, boxes=moved, world=w, memory=b["memory"])[:, 0]
             gains.append((a[:, axis] - base[:, axis]).mean().item() * half[axis])        # in the env's units
             expert.append(float(np.mean(np.clip(rec[:, axis] + shift / sim.MAX_DELTA, -1, 1)
                                         - np.clip(rec[:, axis], -1, 1))))
@@ -214,14 +214,17 @@ def readout_at_start(policy, suite="single", episodes=100, seed_start=data.EVAL_
 
 
 @torch.no_grad()
-def read_boxes(policy, obs, instruction):
-    """The (2, 4) boxes [current target, container] that a --box-head Stage III policy reads off one observation."""
+def read_boxes(policy, obs, instruction, memory=0):
+    """The (2, 4) boxes [current target, container] that a --box-head Stage III policy reads off one observation;
+    memory: the release count that a --memory readout reads with it (data.ReleaseMemory)."""
     if policy.dit is None or policy.dit.boxes is None:
         raise SystemExit("the box readout needs a Stage III checkpoint trained with --box-head")
-    s = {"prefix": data.prompt_ids(policy.tok, instruction), **data.stage3_tail(policy.tok), "image": obs["image"],
+    prompt = data.prompt_ids(policy.tok, instruction, memory if policy.dcfg.get("memory_prompt") else 0)
+    s = {"prefix": prompt, **data.stage3_tail(policy.tok), "image": obs["image"],
          "image_next": obs["image"], "state": data.normalize_state(obs["state"]),
          "actions": np.zeros((data.HORIZON, 4), np.float32), "boxes": np.zeros((2, 4), np.float32)}
-    return policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)))[0].view(2, 4).numpy()
+    return policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)),
+                            torch.tensor([memory]))[0].view(2, 4).numpy()
 
 
 def named_target(task, cot):
@@ -265,6 +268,7 @@ def subtask_after_first(policy, episodes=100, extra=(0, 8), seed_start=data.EVAL
                 continue
             task = info["task"]
             policy.reset(info["instruction"])
+            policy.memory_now = 1                  # the expert has let go of the first (a --memory-prompt model reads it)
             counts[named_target(task, policy.query(obs)["cot"])] += 1
         n = sum(counts.values())
         out[k] = {**{c: v / max(n, 1) for c, v in counts.items()}, "n": n}
@@ -273,30 +277,42 @@ def subtask_after_first(policy, episodes=100, extra=(0, 8), seed_start=data.EVAL
 
 
 @torch.no_grad()
-def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, split="train"):
+def readout_after_first(policy, episodes=100, seed_start=data.EVAL_SEED_START, split="train", strip=None):
     """`long`: does the readout's current-target box move on to the second object once the first is placed? The
     scripted expert drives each episode until it turns to the second target; there the readout's target box is
     compared with both objects' boxes. Returns {"second": box_scores against the second object, "first": against the
-    first, "nearer_first": the fraction of episodes whose box centre lies nearer the first object, "n"}, and for a
-    --place-box readout "place": its second box against where the second object goes (env.place_bbox(1))."""
+    first, "nearer_first": the fraction of episodes whose box centre lies nearer the first object, "far": the
+    fraction whose box centre lies more than FAR from the second object's, "far_seeds": their seeds, "n"}, and for a
+    --place-box readout "place": its second box against where the second object goes (env.place_bbox(1)).
+    strip: a PNG path that gets the first 8 of those far frames, the second object's true box in green and the
+    readout's in yellow (what it binds the second object's words to)."""
     env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT, split=split)
-    second, first, nearer, place = [], [], [], []
+    second, first, nearer, place, far, tiles = [], [], [], [], [], []
     centre = lambda b: (np.asarray(b[:2]) + np.asarray(b[2:])) / 2
     for i in range(episodes):
         obs, info = after_first(env, seed_start + i)
         if obs is None:
             continue                       # the expert failed its first placement: nothing to ask
         task = info["task"]
-        read, read_place = read_boxes(policy, obs, info["instruction"])
+        read, read_place = read_boxes(policy, obs, info["instruction"], memory=1)   # the expert let go of one
         b1, b2 = env.bbox(task.targets[0]), env.bbox(task.targets[1])
         if policy.dit.cfg.place_box:
             place.append((read_place, env.place_bbox(1)))
         second.append((read, b2))
         first.append((read, b1))
         nearer.append(np.linalg.norm(centre(read) - centre(b1)) < np.linalg.norm(centre(read) - centre(b2)))
+        if np.linalg.norm(centre(read) - centre(b2)) > FAR:
+            far.append(seed_start + i)
+            if len(tiles) < 8:
+                tile = obs["image"].repeat(4, 0).repeat(4, 1)
+                draw_box(tile, b2, (0, 255, 0))
+                draw_box(tile, read, (255, 255, 0))
+                tiles.append(tile)
     env.close()
+    if strip and tiles:
+        write_png(strip, frame_strip([tiles], scale=1))
     out = {"second": box_scores(second), "first": box_scores(first), "nearer_first": float(np.mean(nearer)),
-           "n": len(nearer)}
+           "far": len(far) / max(len(nearer), 1), "far_seeds": far, "n": len(nearer)}
     return {**out, "place": box_scores(place)} if policy.dit.cfg.place_box else out
 
 
@@ -361,9 +377,14 @@ class ReadoutWatch:
 
     def act(self, obs):
         env, self.reads = self.env, {}
-        if self.reader is not self.driver and self.t % self.every == 0:
+        watching = self.reader is not self.driver
+        if watching:                     # the reader counts the driver's releases as its own (a --memory DiT)
+            self.reader.remember(obs)
+        if watching and self.t % self.every == 0:
             self.reader.query(obs)
         a = self.driver.act(obs)
+        if watching:
+            self.reader.remember(obs, a)
         self.t += 1
         if "boxes" in self.reads:       # the reader read this observation (its own query, or the one above)
             i = current_target(env)

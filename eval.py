@@ -98,9 +98,23 @@ class Policy:
             raise ValueError("true_boxes replaces a box readout: this checkpoint has none (a Stage III --box-head one)")
         self.true_boxes = true_boxes
         self.unstick, self.last_state, self.ensemble = unstick, None, ensemble
+        # a --memory DiT reads how often its hand has held something and let it go: counted in act() (or, for a
+        # policy that only watches another act, by diagnostics.ReadoutWatch through remember())
+        self.reads_memory = self.dit is not None and self.dit.cfg.memory
+        self.memory, self.memory_now = data.ReleaseMemory(), 0
 
     def reset(self, instruction):
         self.prompt, self.queue, self.last_state = data.prompt_ids(self.tok, instruction), [], None
+        self.instruction = instruction
+        self.memory, self.memory_now = data.ReleaseMemory(), 0
+
+    def remember(self, obs, action=None):
+        """Count this step into the release memory: its observation before the query (action None), then the action
+        taken after it."""
+        if action is None:
+            self.memory_now = self.memory.observe(obs["state"][3])
+        else:
+            self.memory.command(bool(action[3] > 0))
 
     def query(self, obs):
         """One call of model.generate on this observation: its whole output dict."""
@@ -126,9 +140,12 @@ class Policy:
             if self.last_state is not None and np.abs(s - self.last_state).max() < self.unstick:
                 noise_scale, flow_steps = 1.0, 4
             self.last_state = s
-        return generate(self.model, self.tok, image, state, self.prompt, self.mode, n_think=3, img_next=self.img_next,
+        memory = torch.tensor([self.memory_now], device=self.device) if self.reads_memory else None
+        prompt = data.prompt_ids(self.tok, self.instruction, self.memory_now) \
+            if self.dcfg.get("memory_prompt") and self.memory_now else self.prompt       # the prompt with " #k"
+        return generate(self.model, self.tok, image, state, prompt, self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
-                        noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world)
+                        noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world, memory=memory)
 
     def chunk(self, obs):
         """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
@@ -142,6 +159,12 @@ class Policy:
         return np.clip(self.fast.unnormalize(a), -1, 1), out["cot"]
 
     def act(self, obs):
+        self.remember(obs)
+        a = self._act(obs)
+        self.remember(obs, a)
+        return a
+
+    def _act(self, obs):
         if self.ensemble:       # ACT's temporal ensembling: a chunk every step, the overlapping predictions averaged
             chunk, _ = self.chunk(obs)
             self.queue = [c[1:] for c in self.queue if len(c) > 1] + [chunk]
@@ -790,6 +813,9 @@ class Args:
     """for a --box-head Stage III --ckpt: its box readout at t = 0 on --episodes seeds of --suite, the demonstrations'
     layouts (seeds from 0) against unseen ones (the evaluation seeds); with --suite long also once the first object
     is placed"""
+    readout_strip: str = ""
+    """with --box-readout --suite long: write the frames where the readout's target box, at the turn to the second
+    object, lies more than 0.1 image widths from it to this PNG (true box green, read box yellow)"""
     readout_loop: bool = False
     """for a --box-head Stage III --ckpt: its readouts' errors per phase on --episodes evaluation seeds of --suite,
     while the scripted expert acts and while the policy acts on them itself (closed loop; eval.readout_in_loop)"""
@@ -861,10 +887,15 @@ def main(argv=None):
                                           for k, v in res[name].items()) + f" (n = {args.episodes})")
         if args.suite == "long":
             r = res["after the first placement"] = readout_after_first(policy, args.episodes,
-                                                                      data.EVAL_SEED_START + args.seed, args.split)
+                                                                      data.EVAL_SEED_START + args.seed, args.split,
+                                                                      strip=args.readout_strip)
             print(f"long, evaluation layouts, once the expert turns to the second object: the target box has IoU "
                   f"{r['second']['iou']:.3f} with the second object, {r['first']['iou']:.3f} with the first (placed) "
-                  f"one, and lies nearer the first in {100 * r['nearer_first']:.0f}% (n = {r['n']})")
+                  f"one, and lies nearer the first in {100 * r['nearer_first']:.0f}% (n = {r['n']}); more than {FAR} "
+                  f"from the second in {100 * r['far']:.0f}%, seeds {r['far_seeds'][:12]}")
+            if args.readout_strip and r["far_seeds"]:
+                print(f"  wrote {args.readout_strip}: the first 8 of those frames, the second object's box in green, "
+                      f"the readout's in yellow")
             if "place" in r:
                 print(f"  and its place box (where the second object goes) has IoU {r['place']['iou']:.3f}, centre "
                       f"error {r['place']['centre_err']:.3f}")

@@ -633,6 +633,8 @@ class DiTConfig:
     world_head: bool = False     # also read the target's centre and where it goes in the table's frame (a BoxReadout)
                                  # and give the DiT their offsets from the hand and from each other (--world-head)
     world_span: tuple = (0.4, 0.34, 0.228)   # metres per unit of the normalised state's x, y, z (data.STATE_STATS)
+    memory: bool = False         # the DiT and its readouts also read how many times the hand has held something and
+                                 # let it go (data.ReleaseMemory; stage3_flow.py --memory; not in the paper)
 
 
 def timestep_embedding(tau, dim):
@@ -681,24 +683,42 @@ class DiTBlock(nn.Module):
         return torch.addcmul(x, g2, self.mlp(torch.addcmul(b2, self.ln2(x), s2)))
 
 
+MAX_MEMORY = 2      # the highest release count a --memory DiT tells apart (data.ReleaseMemory; two targets at most)
+
+
+def needs_memory(memory, B):
+    if memory is None:
+        raise ValueError("this DiT reads the release memory (stage3_flow.py --memory): pass memory, (B,) counts "
+                         "(data.ReleaseMemory)")
+    return memory.clamp(0, MAX_MEMORY).view(B)
+
+
 class BoxReadout(nn.Module):
     """VLM hidden states (B, T, d) -> (B, 8): the boxes [x1 y1 x2 y2] in [0, 1] of the current target and of the
     container, each read by a learned query that attends to every non-padding state, then an MLP. Trained against
     the true boxes (stage3_flow.py --box-head, L_box), it turns what the VLM knows of where things are into the 8
     numbers that the eighth round's oracle DiT got from the simulator."""
 
-    def __init__(self, d, n_head=4, n_out=4):
+    def __init__(self, d, n_head=4, n_out=4, memory=False):
         super().__init__()
         self.n_head = n_head
         self.query = nn.Parameter(torch.randn(2, d) * 0.02)        # the target, the container
         self.kv = nn.Linear(d, 2 * d)
         self.mlp = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, n_out))
+        # with a memory, each count of releases moves the queries (zero-initialised: a trained readout is unchanged)
+        self.memory = nn.Embedding(MAX_MEMORY + 1, 2 * d) if memory else None
+        if memory:
+            nn.init.zeros_(self.memory.weight)
 
-    def forward(self, cond, cond_pad):
+    def forward(self, cond, cond_pad, memory=None):
+        """memory (B,) long: the release counts, for a readout built with memory=True."""
         B, T, d = cond.shape
         h = self.n_head
         k, v = (x.view(B, T, h, d // h).transpose(1, 2) for x in self.kv(cond).chunk(2, -1))    # (B, h, T, dh)
-        q = self.query.view(1, 2, h, d // h).transpose(1, 2).expand(B, -1, -1, -1)            # (B, h, 2, dh)
+        q = self.query.expand(B, 2, d)
+        if self.memory is not None:
+            q = q + self.memory(needs_memory(memory, B)).view(B, 2, d)
+        q = q.view(B, 2, h, d // h).transpose(1, 2)                                            # (B, h, 2, dh)
         mask = ~cond_pad[:, None, None] if cond_pad.any() else None
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(B, 2, d)
         return torch.sigmoid(self.mlp(o)).flatten(1)                                            # (B, 2 n_out)
@@ -725,9 +745,12 @@ class ActionExpert(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.boxes = BoxReadout(cfg.d_cond) if cfg.box_head else None
+        self.boxes = BoxReadout(cfg.d_cond, memory=cfg.memory) if cfg.box_head else None
         self.state_in = nn.Linear(len(cfg.state_cols) + 8 * cfg.box_head, d)
-        self.world = BoxReadout(cfg.d_cond, n_out=3) if cfg.world_head else None   # target and place, x y z each
+        self.world = BoxReadout(cfg.d_cond, n_out=3, memory=cfg.memory) if cfg.world_head else None   # x y z each
+        self.memory_in = nn.Embedding(MAX_MEMORY + 1, d) if cfg.memory else None   # into the state token
+        if cfg.memory:
+            nn.init.zeros_(self.memory_in.weight)
         if self.world is not None:       # zero-initialised: added to a trained DiT, it changes nothing at first
             self.world_in = nn.Linear(6, d)
             nn.init.zeros_(self.world_in.weight)
@@ -744,20 +767,23 @@ class ActionExpert(nn.Module):
         one = torch.tensor([1.0, 1.0, 0.0, 1.0, 1.0, 0.0]).repeat_interleave(d)
         self.register_buffer("ada_one", one, persistent=False)
 
-    def context(self, state, cond, cond_pad, boxes=None, world=None):
+    def context(self, state, cond, cond_pad, boxes=None, world=None, memory=None):
         """What no Euler step changes: the state and future tokens (B, 1 + nf, d), each cross block's keys and values
         of the projected VLM states, and the mask (B, 1, 1, T) of their non-padding positions (None if no padding).
         boxes (B, 8): what a box-head DiT reads beside the state instead of its own readout's; world (B, 6): the same
-        for a world-head DiT (training, or a diagnostic: eval.py --true-boxes)."""
+        for a world-head DiT (training, or a diagnostic: eval.py --true-boxes); memory (B,) long: the release
+        counts, which a --memory DiT needs."""
         B, n_pre = state.shape[0], 1 + self.cfg.n_future
         ee = state[:, :3]
         state = state[:, list(self.cfg.state_cols)]                           # (B, S): all 4 by default
         if self.boxes is not None:       # the boxes it reads itself; L_box alone trains them (no action gradient)
-            state = torch.cat([state, self.boxes(cond, cond_pad).detach() if boxes is None else boxes], 1)
+            state = torch.cat([state, self.boxes(cond, cond_pad, memory).detach() if boxes is None else boxes], 1)
         s = self.state_in(state)
         if self.world is not None:       # likewise: L_world alone trains the readout
-            world = self.world(cond, cond_pad).detach() if world is None else world
+            world = self.world(cond, cond_pad, memory).detach() if world is None else world
             s = s + self.world_in(world_offsets(world, ee, self.cfg.world_span))
+        if self.memory_in is not None:
+            s = s + self.memory_in(needs_memory(memory, B))
         pre = torch.cat([s[:, None], self.future.expand(B, -1, -1)], 1) + self.pos[:n_pre]
         cond = self.cond_proj(cond)                                           # (B, T, d)
         kvs = [blk.keys_values(cond) if blk.cross else None for blk in self.blocks]
@@ -778,16 +804,16 @@ class ActionExpert(nn.Module):
             x = blk(x, mod, kv, mask)
         return self.out(self.ln_out(x[:, -self.cfg.horizon:]))               # (B, H, D)
 
-    def forward(self, a_tau, tau, state, cond, cond_pad, boxes=None, world=None):
+    def forward(self, a_tau, tau, state, cond, cond_pad, boxes=None, world=None, memory=None):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
-        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes, world))
+        return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes, world, memory))
 
-    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None, world=None):
+    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None, world=None, memory=None):
         """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
         that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus.
         boxes (B, 8): read by a box-head DiT instead of its readout's (a diagnostic: eval.py --true-boxes)."""
         steps = steps or self.cfg.flow_steps
-        ctx = self.context(state, cond, cond_pad, boxes, world)
+        ctx = self.context(state, cond, cond_pad, boxes, world, memory)
         a, dt = noise, 1.0 / steps
         taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
         mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
@@ -804,7 +830,7 @@ def sample_tau(n, dist, device=None):
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 
 
-def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, boxes=None, world=None):
+def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, boxes=None, world=None, memory=None):
     """L_act_con = E || v(a_tau, tau | h) - (a - eps) ||^2 with a_tau = (1 - tau) eps + tau a (paper, Stage III).
     samples > 1 draws that many (eps, tau) per sample on the same condition h. boxes, world: see
     ActionExpert.context."""
@@ -812,10 +838,11 @@ def flow_matching_loss(dit, actions, state, cond, cond_pad, samples=1, boxes=Non
         actions, state, cond, cond_pad = (x.repeat_interleave(samples, 0) for x in (actions, state, cond, cond_pad))
         boxes = None if boxes is None else boxes.repeat_interleave(samples, 0)
         world = None if world is None else world.repeat_interleave(samples, 0)
+        memory = None if memory is None else memory.repeat_interleave(samples, 0)
     eps = torch.randn_like(actions)
     tau = sample_tau(actions.shape[0], dit.cfg.tau_dist, actions.device)
     a_tau = (1 - tau[:, None, None]) * eps + tau[:, None, None] * actions
-    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad, boxes, world), actions - eps)
+    return F.mse_loss(dit(a_tau, tau, state, cond, cond_pad, boxes, world, memory), actions - eps)
 
 
 def euler_sample(velocity, noise, steps):
@@ -876,7 +903,7 @@ class Generator:
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
              max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
-             boxes=None, world=None):
+             boxes=None, world=None, memory=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
@@ -885,7 +912,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
     the DiT's cfg.flow_steps; `boxes` (1, 8) and `world` (1, 6), if given, replace a box-head or world-head DiT's
-    readouts); otherwise from greedy FAST decoding.
+    readouts; `memory` (1,) the release count that a --memory DiT reads); otherwise from greedy FAST decoding.
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
     "cot_ids": the CoT's token ids as generated}.
     """
@@ -916,7 +943,8 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     if dit is not None:
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
-        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, boxes=boxes, world=world)[0]
+        out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, boxes=boxes, world=world,
+                                    memory=memory)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

@@ -103,6 +103,11 @@ class Args(TrainArgs):
     qa_pairs: float = 0.0
     """with --qa-task: the share of the fresh scenes that are minimal pairs, a `long` scene as it is and with its first
     target placed, the one task sample naming the first target and the other the second (0: off)"""
+    memory_prompt: bool = False
+    """the prompt says how many things the hand has let go so far (" #1" before the " @ ", data.prompt_text; counted
+    from the robot's own opening and commands, data.ReleaseMemory), in the demonstrations and in the fresh scenes
+    whose first target is placed, so that in `long` the VLM can tell which named target is current (not in the
+    paper; README, sixteenth round); Stages II and III keep it"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -357,11 +362,12 @@ def save_on_rank0(path, stage, **parts):
         save_checkpoint(path, stage, **parts)
 
 
-def build_dataset(path, mode, tok, fast, dcfg, place_box=False):
+def build_dataset(path, mode, tok, fast, dcfg, place_box=False, memory_targets=False):
     """The sequences of one stage/variant of a dataset file (see data.SequenceDataset); dcfg = data_config(...)."""
     return data.SequenceDataset(data.load_dataset(path), tok, fast, mode=mode, img_next=dcfg["img_next"],
                                 actions=(mode != "stage3"), horizon=dcfg["horizon"], future=dcfg["future"],
-                                place_box=place_box)
+                                place_box=place_box, memory_prompt=dcfg.get("memory_prompt", False),
+                                memory_targets=memory_targets)
 
 
 def data_parts(tok, fast):
@@ -370,7 +376,8 @@ def data_parts(tok, fast):
 
 
 def data_config(args):
-    return {"img_next": args.img_next, "horizon": args.horizon, "future": args.future, "cot": args.cot}
+    return {"img_next": args.img_next, "horizon": args.horizon, "future": args.future, "cot": args.cot,
+            "memory_prompt": args.memory_prompt}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -452,7 +459,8 @@ def main(argv=None):
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,
-                                        placed=args.qa_placed, pairs=args.qa_pairs) if args.qa_batch else None
+                                        placed=args.qa_placed, pairs=args.qa_pairs,
+                                        memory_prompt=args.memory_prompt) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)

@@ -120,6 +120,14 @@ class Args(TrainArgs):
     fourteenth round)"""
     place_shift_frac: float = 0.5
     """with --place-shift: the share of those rows that are moved"""
+    memory: bool = False
+    """the DiT and its readouts also read how many times the hand has held something and let it go, counted from
+    the robot's own opening and gripper commands (data.ReleaseMemory), so that in `long` they know which named target
+    is current, which the VLM does not see (README, fifteenth and sixteenth rounds); with --init-stage stage3 it is
+    added to the trained DiT (zero-initialised). Not in the paper, whose policy acts on the current frame alone"""
+    memory_prompt: bool = False
+    """the VLM's prompt says how many things the hand has let go (stage1_explicit.py --memory-prompt), from here on
+    even for a VLM trained without it; on by itself for a VLM trained with it"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -176,13 +184,13 @@ def move_place(cam, boxes, world, place, delta):
     return boxes, world
 
 
-def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale):
+def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale, memory=None):
     """--place-shift on the rows `rows` (n,) of the demonstrations' part: the place point moved by delta ~ U(-scale,
     scale) metres in x, y, in the boxes (n, 8) and world values (n, 6) the DiT reads (its readouts' own when None),
     and the chunks relabelled for the moved goal. Returns (boxes, world, actions)."""
-    boxes = dit.boxes(cond, pad).detach() if boxes is None else boxes.clone()
+    boxes = dit.boxes(cond, pad, memory).detach() if boxes is None else boxes.clone()
     if dit.world is not None:
-        world = dit.world(cond, pad).detach() if world is None else world.clone()
+        world = dit.world(cond, pad, memory).detach() if world is None else world.clone()
     true = data.world_metres(demo["world"][rows].cpu().numpy())                         # (m, 2, 3)
     delta = np.zeros((len(true), 3))
     delta[:, :2] = (torch.rand(len(true), 2).numpy() * 2 - 1) * scale
@@ -222,20 +230,24 @@ def main(argv=None):
     model = build_model(ck).to(device)
     tok, fast = load_tokenizers(ck)
     dcfg = dict(ck["data_config"])
+    dcfg["memory_prompt"] = dcfg.get("memory_prompt", False) or args.memory_prompt
     dit_cfg = DiTConfig(**ck["dit_config"]) if warm else DiTConfig(
         d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
         horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
         state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
-        box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head)
-    grow = warm and args.world_head and not dit_cfg.world_head       # a world readout added to a trained DiT
-    if grow:
-        dit_cfg = replace(dit_cfg, world_head=True)
-    if warm and not args.world_head and dit_cfg.world_head:
-        raise SystemExit(f"--init {args.init} has a world readout: go on with --world-head")
+        box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head,
+        memory=args.memory)
+    grow = {}                            # parts added to a trained DiT: a world readout, the release memory
+    for flag, what in (("world_head", "a world readout"), ("memory", "the release memory")):
+        if warm and getattr(args, flag) and not getattr(dit_cfg, flag):
+            grow[flag] = True
+        if warm and not getattr(args, flag) and getattr(dit_cfg, flag):
+            raise SystemExit(f"--init {args.init} has {what}: go on with --{flag.replace('_', '-')}")
+    dit_cfg = replace(dit_cfg, **grow)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
         missing, _ = dit.load_state_dict(ck["dit"], strict=not grow)
-        assert all(k.startswith("world") for k in missing), missing
+        assert all(k.startswith("world") or "memory" in k for k in missing), missing
     mode = stage3_mode(source, dcfg)
     if args.world_head and dit.boxes is None:
         raise SystemExit("--world-head goes with the box readout (--box-head), whose --box-fresh scenes it shares")
@@ -245,7 +257,8 @@ def main(argv=None):
     if args.box_fresh and mode != "stage3":     # the ablation variants without a curriculum
         print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")
         args = replace(args, box_fresh=0)
-    dataset = build_dataset(args.data, mode, tok, fast, dcfg, place_box=dit_cfg.place_box)
+    dataset = build_dataset(args.data, mode, tok, fast, dcfg, place_box=dit_cfg.place_box,
+                            memory_targets=dit_cfg.memory)     # a memory readout moves on as the count does
     start = ck["step"] if args.resume else 0
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
     if args.freeze_vlm:
@@ -263,7 +276,8 @@ def main(argv=None):
 
     # --box-fresh draws its scenes from the same seed block as --qa-batch (the same layouts, other grippers)
     fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True,
-                                    place_box=dit_cfg.place_box) if args.box_fresh else None
+                                    place_box=dit_cfg.place_box, memory_prompt=dcfg["memory_prompt"]) \
+        if args.box_fresh else None
     if fresh is not None and (args.steps - start) * max(1, args.box_fresh // world_size()) > data.QA_BLOCK:
         raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
                          f"block of seeds holds ({data.QA_BLOCK} per process): fewer of them, or more processes")
@@ -287,7 +301,7 @@ def main(argv=None):
         for name, head, key in (("box", dit.boxes, "boxes"), ("world", dit.world, "world")):
             if head is None:                 # L_box, and L_world for a world readout: L1 against the sim's truth
                 continue
-            read, true = head(cond, pad), batch[key].flatten(1)
+            read, true = head(cond, pad, batch["memory"]), batch[key].flatten(1)
             terms[f"L_{name}"] = torch.nn.functional.l1_loss(read[:n], true[:n])
             if extra:
                 terms[f"L_{name}_fresh"] = torch.nn.functional.l1_loss(read[n:], true[n:])
@@ -299,17 +313,17 @@ def main(argv=None):
                 read = torch.where(teach, noisy, read.detach())
                 boxes, world = (read, world) if name == "box" else (boxes, read)
         cond, pad = cond[:n], pad[:n]
-        demo = {k: batch[k][:n] for k in ("actions", "state", "boxes", "world", "steer")}
+        demo = {k: batch[k][:n] for k in ("actions", "state", "boxes", "world", "steer", "memory")}
         if cam is not None:
             rows = demo["steer"] & (torch.rand(n, device=device) < args.place_shift_frac)
             if rows.any():
                 boxes, world, demo["actions"] = shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows,
-                                                            args.place_shift)
+                                                            args.place_shift, demo["memory"])
         if args.cond_drop:               # these rows act without the VLM states: on the state and the readouts alone
             drop = torch.rand(n, 1, 1, device=device) < args.cond_drop
             cond = cond.masked_fill(drop, 0.0)
         loss = flow_matching_loss(dit, demo["actions"], dit_state(demo, dit), cond, pad, samples=args.flow_samples,
-                                  boxes=boxes, world=world)
+                                  boxes=boxes, world=world, memory=demo["memory"])
         readouts, terms = terms, {"L_act_con": loss, **terms}
         for l_read in readouts.values():
             loss = loss + args.w_box * l_read

@@ -659,3 +659,53 @@ def test_steer_chunks_relabel_the_carry_for_a_moved_goal(long):
     assert np.array_equal(moved[..., 2:], chunk[..., 2:])          # height and gripper as they were
     noisy = chunk + 0.05                                            # the expert's noise: kept step by step
     assert np.allclose(data.steer_chunks(noisy, goal, np.zeros((1, 2))), noisy, atol=1e-6)
+
+
+def test_release_memory_counts_each_object_held_and_let_go_from_the_robots_own_signals(single, long):
+    """ReleaseMemory counts a release once the fingers, closed on something, are open again: in the demonstrations
+    it turns to 1 where `long` turns to its second target (within the release) and ends at one count per target;
+    fingers closed on nothing, or a grasp held to the end, count nothing."""
+    for d, n_targets in ((single, 1), (long, 2)):
+        m = data.release_counts(d)
+        for e, s in episodes(d):
+            mem, seg, k = m[s], d["segment"][s], d["segment_target"][s]
+            assert mem[0] == 0 and mem[-1] == n_targets and np.all(np.diff(mem) >= 0)
+            assert np.all(mem[seg == "grasp"] == k[seg == "grasp"])      # while grasping target k: k let go so far
+            off = np.flatnonzero(np.minimum(mem, n_targets - 1) != k)   # only late in a release may they differ
+            assert np.all(seg[off] == "release")
+    m = data.release_counts(long)
+    moved = data.current_after_release(long, m)        # the labels of a --memory readout move on with the count
+    diff = moved["segment_target"] != long["segment_target"]
+    assert diff.any() and np.all(long["segment"][diff] == "release") and np.all(moved["segment_target"][diff] == 1)
+    assert np.allclose(moved["bbox"][diff], long["object_bboxes"][diff, 1], atol=1e-4)
+    assert np.array_equal(moved["bbox"][~diff], long["bbox"][~diff])
+    shut = np.r_[np.ones(3), 0.67, 0.33, np.zeros(5), 0.5, np.ones(3)]  # closed on nothing: the fingers meet
+    close = np.r_[np.zeros(3, bool), np.ones(7, bool), np.zeros(4, bool)]
+    assert np.all(data.releases(shut, close) == 0)
+    held = np.r_[np.ones(3), np.full(7, 0.66), 0.67, 0.69, np.ones(2)]  # on an object, let go at step 10
+    assert data.releases(held, close).tolist() == [0] * 12 + [1, 1]      # counted once the fingers are open again
+    assert np.all(data.releases(held[:10], close[:10]) == 0)             # still holding at the end
+
+
+def test_memory_prompt_says_how_many_things_the_hand_has_let_go(long, toks):
+    """With memory_prompt the prompt of each frame is the instruction with " #k" before " @ " once ReleaseMemory
+    counts k > 0 (the demonstrations of `long` after the first release, and the fresh scenes whose first target is
+    placed); without it, and in the questions, the prompt is the instruction alone."""
+    tok, fast = toks
+    instr = "put the red cube and then the blue cylinder in the white bowl"
+    assert data.prompt_text(instr) == data.prompt_text(instr, 0) == instr + " @ "
+    assert data.prompt_text(instr, 1) == instr + " #1 @ "
+    plain = data.SequenceDataset(long, tok, fast, mode="stage3")
+    marked = data.SequenceDataset(long, tok, fast, mode="stage3", memory_prompt=True)
+    mem = data.release_counts(long)
+    assert set(mem) == {0, 1, 2}
+    for i in range(len(marked)):
+        t = marked.index[i]
+        want = data.prompt_ids(tok, long["instructions"][long["episode"][t]], int(mem[t]))
+        assert marked[i]["prefix"] == want and marked[i]["memory"] == mem[t]
+        assert plain[i]["prefix"] == data.prompt_ids(tok, long["instructions"][long["episode"][t]])
+    g = data.GroundingQuestions(tok, seed=0, task=True, placed=1.0, memory_prompt=True)
+    b = g.batch(4, per_scene=4)
+    texts = [tok.decode(row[row > 0].tolist()) for row in b["instr"]]
+    assert texts[0].endswith(" #1 @ ") and b["memory"][0] == 1             # the task sample, first target placed
+    assert not any("#" in t for t in texts[1:]) and (b["memory"][1:] == 0).all()   # the questions

@@ -378,7 +378,7 @@ def test_place_gain_tells_a_dit_that_steers_by_the_place_point_from_one_that_doe
             self.by, self.boxes, self.cfg = by, object(), SimpleNamespace(place_box=True)
             self.world = object() if by == "world" else None
 
-        def sample(self, noise, state, cond, pad, steps=None, boxes=None, world=None):
+        def sample(self, noise, state, cond, pad, steps=None, boxes=None, world=None, memory=None):
             a = torch.zeros_like(noise)
             if self.by == "world":       # the place point in metres, as an action that moves there in one step
                 place = world[:, 3:5].numpy() * (high - low)[:2] + low[:2]
@@ -434,7 +434,7 @@ def test_readout_watch_scores_the_readouts_against_the_sim_in_each_phase():
         dit = SimpleNamespace(boxes=Truth(lambda e: dg.oracle_boxes(e, place=True), np.array([dx, 0, dx, 0])),
                               world=Truth(dg.oracle_world, dx * 10 * dw * np.array([1, 0, 0])),
                               cfg=SimpleNamespace(place_box=True))
-        return SimpleNamespace(dit=dit, reset=lambda instruction: None,
+        return SimpleNamespace(dit=dit, reset=lambda instruction: None, remember=lambda obs, action=None: None,
                                query=lambda obs: (dit.boxes(None, None), dit.world(None, None)))
 
     for dx in (0.0, 0.15):

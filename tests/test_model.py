@@ -1,4 +1,5 @@
 """The network of model.py as a specification: the LaRA mask, latent thinking, the EMA target, flow matching."""
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -189,23 +190,25 @@ def test_dit_learns_a_toy_conditional_distribution():
 
 def test_flow_samples_pair_each_condition_with_its_own_actions():
     """flow_matching_loss(samples=k) trains on k (eps, tau) draws per sample: B * k rows, in which row j holds
-    sample j // k's actions, state, condition, padding, boxes and world values (a mix-up would teach the wrong
-    chunk)."""
+    sample j // k's actions, state, condition, padding, boxes, world values and release count (a mix-up would teach
+    the wrong chunk)."""
     seen = {}
 
     class Recorder(torch.nn.Module):
         cfg = DiTConfig(d_cond=4, horizon=2, action_dim=2)
 
-        def forward(self, a_tau, tau, state, cond, pad, boxes, world):
-            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad, boxes=boxes, world=world)
+        def forward(self, a_tau, tau, state, cond, pad, boxes, world, memory):
+            seen.update(a_tau=a_tau, tau=tau, state=state, cond=cond, pad=pad, boxes=boxes, world=world, memory=memory)
             return torch.zeros_like(a_tau)
     B, k = 3, 4
     actions = torch.arange(B, dtype=torch.float)[:, None, None].expand(B, 2, 2)
     state, cond = actions[:, 0].clone(), actions[:, :1, :1].expand(B, 5, 4).clone()
     pad = torch.tensor([[False] * 5, [False] * 4 + [True], [False] * 3 + [True] * 2])
-    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k, boxes=state * 10, world=state * 100)
+    flow_matching_loss(Recorder(), actions, state, cond, pad, samples=k, boxes=state * 10, world=state * 100,
+                       memory=torch.arange(B))
     owner = torch.arange(B).repeat_interleave(k).float()
     assert torch.equal(seen["boxes"][:, 0], owner * 10) and torch.equal(seen["world"][:, 0], owner * 100)
+    assert torch.equal(seen["memory"], owner.long())
     assert seen["a_tau"].shape == (B * k, 2, 2) and seen["tau"].unique().numel() == B * k   # fresh draws
     assert torch.equal(seen["state"][:, 0], owner) and torch.equal(seen["cond"][:, 0, 0], owner)
     assert torch.equal(seen["pad"].sum(1), torch.tensor([0, 1, 2]).repeat_interleave(k))
@@ -352,3 +355,28 @@ def test_a_world_readout_added_to_a_trained_dit_changes_nothing_until_it_trains(
         new.world_in.weight.normal_()
         assert not torch.allclose(v, new(a, tau, state, cond, pad, world=world), atol=1e-3)
         assert not torch.allclose(new(a, tau, state, cond, pad, world=world), new(a, tau, state, cond, pad))
+
+
+def test_the_release_memory_added_to_a_trained_dit_changes_nothing_until_it_trains():
+    """DiTConfig(memory=True): the release count enters the state token and moves each readout's queries through
+    zero-initialised embeddings, so a trained DiT that gains it (stage3_flow.py --init-stage stage3 --memory) acts
+    and reads as before; once they have weights, the velocity and the boxes depend on the count. Without a count the
+    DiT refuses to guess one."""
+    torch.manual_seed(0)
+    cfg = DiTConfig(d_cond=8, d_model=16, n_layer=2, n_head=2, horizon=4, n_future=1, box_head=True, world_head=True)
+    old = ActionExpert(cfg).eval()
+    new = ActionExpert(DiTConfig(**{**cfg.__dict__, "memory": True})).eval()
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert sorted(missing) == ["boxes.memory.weight", "memory_in.weight", "world.memory.weight"] and not unexpected
+    a, tau, cond, pad = torch.randn(2, 4, 4), torch.rand(2), torch.randn(2, 3, 8), torch.zeros(2, 3, dtype=torch.bool)
+    state, none, one = torch.rand(2, 4), torch.zeros(2, dtype=torch.long), torch.ones(2, dtype=torch.long)
+    with torch.no_grad():
+        v = old(a, tau, state, cond, pad)
+        assert torch.allclose(v, new(a, tau, state, cond, pad, memory=one), atol=1e-6)
+        with pytest.raises(ValueError, match="release memory"):
+            new(a, tau, state, cond, pad)
+        new.memory_in.weight.normal_()
+        assert not torch.allclose(new(a, tau, state, cond, pad, memory=none), new(a, tau, state, cond, pad, memory=one))
+        assert torch.equal(new.boxes(cond, pad, none), new.boxes(cond, pad, one))
+        new.boxes.memory.weight.normal_()
+        assert not torch.allclose(new.boxes(cond, pad, none), new.boxes(cond, pad, one))

@@ -219,6 +219,9 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     with torch.no_grad():                    # a readout pushed to the image's corner is far from every box
         policy.dit.boxes.mlp[-1].bias += 30.0
     assert readout_at_start(policy, episodes=2, seed_start=0)["target"]["iou"] == 0
+    strip = os.path.join(out, "far.png")                # and at the turn: both seeds far, both frames drawn
+    r = readout_after_first(policy, episodes=2, seed_start=0, strip=strip)
+    assert r["far"] == 1 and r["far_seeds"] == [0, 1] and os.path.getsize(strip) > 0
     with pytest.raises(SystemExit, match="--box-head"):
         readout_at_start(E.Policy(os.path.join(stage2_run, "ckpt.pt"), mode="latent"), episodes=1)
     with pytest.raises(SystemExit, match="use one of them"):                # predicted or true boxes, not both
@@ -238,9 +241,9 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
         seen["batches"].append(b)
         return to_device(b, device)
 
-    def record_boxes(dit, actions, state, cond, pad, samples=1, boxes=None, world=None):
+    def record_boxes(dit, actions, state, cond, pad, samples=1, boxes=None, world=None, memory=None):
         seen["boxes"].append((seen["batches"][-1]["boxes"].flatten(1)[:len(actions)], boxes))
-        return flow(dit, actions, state, cond, pad, samples=samples, boxes=boxes, world=world)
+        return flow(dit, actions, state, cond, pad, samples=samples, boxes=boxes, world=world, memory=memory)
     monkeypatch.setattr(stage3_flow, "to_device", record_batch)
     monkeypatch.setattr(stage3_flow, "flow_matching_loss", record_boxes)
     base = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "8",
@@ -312,6 +315,51 @@ def test_stage3_world_head_grows_on_a_trained_dit_and_learns_where_things_are(si
     ok, steps, *_ = E.rollout(true, env, 0)
     assert steps == 4
     with pytest.raises(SystemExit, match="world readout"):
+        stage3_flow.main(base + ["--init", os.path.join(grown, "ckpt.pt"), "--init-stage", "stage3", "--out",
+                                 str(tmp_path / "x"), "--steps", "2"])
+
+
+def test_stage3_memory_grows_on_a_trained_dit_and_the_policy_counts_its_own_releases(sim_dataset, stage2_run,
+                                                                                     tmp_path):
+    """--init-stage stage3 --memory: a trained box-head DiT gains the release memory and trains with it. The policy
+    counts its releases from what it measures and commands (data.ReleaseMemory), here while the scripted expert acts
+    through it: 0 until the object is let go, 1 after, and 0 again after reset; its chunk depends on the count. A
+    memory checkpoint goes on only with --memory."""
+    import eval as E
+    import sim
+    base = ["--data", sim_dataset, "--batch-size", "8", "--log-every", "5", "--lr", "3e-3", "--dit-lr", "3e-3"]
+    first = str(tmp_path / "box")
+    stage3_flow.main(base + ["--init", os.path.join(stage2_run, "ckpt.pt"), "--out", first, "--steps", "2",
+                             "--dit-d-model", "32", "--dit-layers", "2"])
+    grown = str(tmp_path / "memory")
+    stage3_flow.main(base + ["--init", os.path.join(first, "ckpt.pt"), "--init-stage", "stage3", "--out", grown,
+                             "--steps", "5", "--memory"])
+    ck = load_checkpoint(os.path.join(grown, "ckpt.pt"), "stage3")
+    assert ck["dit_config"]["memory"] and ck["dit"]["memory_in.weight"].abs().sum() > 0
+    policy = E.Policy(ck)
+    env = sim.PickPlaceEnv(suite="single")
+    obs, info = env.reset(seed=0)
+    expert = sim.ScriptedExpert(env, seed=0)
+    policy.reset(info["instruction"])
+    counts, phases = [], []
+    for t in range(env.max_steps):
+        policy.remember(obs)
+        counts.append(policy.memory_now)
+        a = expert.act(obs)
+        phases.append(expert.phase)
+        policy.remember(obs, a)
+        obs, _, done, _, _ = env.step(a)
+        if done:
+            break
+    opened = phases.index("open")                # the expert's release starts here; the count follows it
+    assert counts[:opened + 1] == [0] * (opened + 1) and counts[-1] == 1
+    assert set(counts) == {0, 1} and sorted(counts) == counts
+    here = policy.chunk(obs)[0]
+    policy.memory_now = 0
+    assert not np.allclose(here, policy.chunk(obs)[0])
+    policy.reset(info["instruction"])
+    assert policy.memory_now == 0 and policy.memory.count == 0
+    with pytest.raises(SystemExit, match="release memory"):
         stage3_flow.main(base + ["--init", os.path.join(grown, "ckpt.pt"), "--init-stage", "stage3", "--out",
                                  str(tmp_path / "x"), "--steps", "2"])
 
