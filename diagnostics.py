@@ -48,7 +48,8 @@ def action_reliance(ck, dataset, n=256, seed=0):
         dit.load_state_dict(ck["dit"])
     model.eval(), dit.eval()
     d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
-    ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"], horizon=dcfg["horizon"])
+    ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"], horizon=dcfg["horizon"],
+                              memory_prompt=dcfg.get("memory_prompt", False), memory_targets=dit.cfg.memory)
     b = ds.random_batch(n, seed)
     perm = derangement(len(b["state"]), seed)
 
@@ -82,7 +83,8 @@ def place_gain(policy, dataset, n=64, shift=0.02, seed=0, without_vlm=False):
         raise ValueError("place_gain moves the place box: use a --box-head --place-box Stage III checkpoint")
     model, tok, fast = policy.model, policy.tok, policy.fast
     d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
-    ds = data.SequenceDataset(d, tok, fast, mode="stage3", img_next=policy.dcfg["img_next"], place_box=True)
+    ds = data.SequenceDataset(d, tok, fast, mode="stage3", img_next=policy.dcfg["img_next"], place_box=True,
+                              memory_prompt=policy.dcfg.get("memory_prompt", False), memory_targets=dit.cfg.memory)
     phase, target = d["phases"][ds.index], d["segment_target"][ds.index]
     env = sim.PickPlaceEnv()                       # its camera, to move the place box as the place point moves
     sim.mujoco.mj_forward(env.model, env.data)
@@ -584,7 +586,8 @@ def collect_latents(ck, dataset_path, n=256, seed=0):
     dcfg = ck["data_config"]
     mode = "stage3" if ck["stage"] in ("stage2", "stage3") and dcfg["cot"] == "explicit" else "stage1"
     ds = data.SequenceDataset(data.load_dataset(dataset_path), tok, fast, mode=mode, img_next=dcfg["img_next"],
-                              actions=False, horizon=dcfg["horizon"], future=dcfg["future"])
+                              actions=False, horizon=dcfg["horizon"], future=dcfg["future"],
+                              memory_prompt=dcfg.get("memory_prompt", False))
     batch = ds.random_batch(n, seed)
     h, types = model(batch)
     out = {"img_next": h[types == IMG_NEXT].numpy()}

@@ -413,7 +413,8 @@ def image_reliance(ck, dataset, n=128, seed=0):
         b = dataset.batch(n)
     else:
         d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
-        ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"])
+        ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"],
+                                  memory_prompt=dcfg.get("memory_prompt", False))
         b = ds.random_batch(n, seed)
     b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
     own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))

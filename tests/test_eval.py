@@ -375,7 +375,7 @@ def test_place_gain_tells_a_dit_that_steers_by_the_place_point_from_one_that_doe
 
     class FakeDiT:
         def __init__(self, by):
-            self.by, self.boxes, self.cfg = by, object(), SimpleNamespace(place_box=True)
+            self.by, self.boxes, self.cfg = by, object(), SimpleNamespace(place_box=True, memory=False)
             self.world = object() if by == "world" else None
 
         def sample(self, noise, state, cond, pad, steps=None, boxes=None, world=None, memory=None):

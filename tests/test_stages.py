@@ -285,19 +285,26 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
         assert (cont - row).abs().max(1).values.min() < 1e-6             # --no-place-box: the container's box
 
 
+def grow_a_trained_dit(sim_dataset, stage2_run, tmp_path, steps, *flags):
+    """A box-head Stage III run of 2 steps, then `steps` more from it with `flags` added (--init-stage stage3): the
+    grown run's folder, and the arguments both runs share."""
+    base = ["--data", sim_dataset, "--batch-size", "8", "--log-every", "5", "--lr", "3e-3", "--dit-lr", "3e-3"]
+    first = str(tmp_path / "box")
+    stage3_flow.main(base + ["--init", os.path.join(stage2_run, "ckpt.pt"), "--out", first, "--steps", "2",
+                             "--dit-d-model", "32", "--dit-layers", "2"])
+    grown = str(tmp_path / "grown")
+    stage3_flow.main(base + ["--init", os.path.join(first, "ckpt.pt"), "--init-stage", "stage3", "--out", grown,
+                             "--steps", str(steps), *flags])
+    return grown, base
+
+
 def test_stage3_world_head_grows_on_a_trained_dit_and_learns_where_things_are(sim_dataset, stage2_run, tmp_path):
     """--init-stage stage3 --world-head: a trained box-head DiT gains a world readout (test_model checks that it
     starts as a no-op), L_world falls, and the policy's chunk then depends on the world values; --true-boxes hands it
     the sim's (eval.oracle_world). A world-head checkpoint goes on only with --world-head."""
     import eval as E
     import sim
-    base = ["--data", sim_dataset, "--batch-size", "8", "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3"]
-    first = str(tmp_path / "box")
-    stage3_flow.main(base + ["--init", os.path.join(stage2_run, "ckpt.pt"), "--out", first, "--steps", "2",
-                             "--dit-d-model", "32", "--dit-layers", "2"])
-    grown = str(tmp_path / "world")
-    stage3_flow.main(base + ["--init", os.path.join(first, "ckpt.pt"), "--init-stage", "stage3", "--out", grown,
-                             "--steps", "40", "--world-head"])
+    grown, base = grow_a_trained_dit(sim_dataset, stage2_run, tmp_path, 40, "--world-head")
     start, end = first_last(metrics(grown), "L_world", n=1)
     assert end < 0.8 * start, (start, end)             # 0.18 -> 0.13 in 40 steps
     assert "L_world_fresh" in metrics(grown)[-1]
@@ -320,22 +327,22 @@ def test_stage3_world_head_grows_on_a_trained_dit_and_learns_where_things_are(si
 
 
 def test_stage3_memory_grows_on_a_trained_dit_and_the_policy_counts_its_own_releases(sim_dataset, stage2_run,
-                                                                                     tmp_path):
-    """--init-stage stage3 --memory: a trained box-head DiT gains the release memory and trains with it. The policy
-    counts its releases from what it measures and commands (data.ReleaseMemory), here while the scripted expert acts
-    through it: 0 until the object is let go, 1 after, and 0 again after reset; its chunk depends on the count. A
-    memory checkpoint goes on only with --memory."""
+                                                                                     tmp_path, monkeypatch):
+    """--init-stage stage3 --memory --memory-prompt: a trained box-head DiT gains the release memory and trains with
+    it, and the VLM's prompt says the count. The policy counts its releases from what it measures and commands
+    (data.ReleaseMemory), here while the scripted expert acts through it: 0 until the object is let go, 1 after, and
+    0 again after reset; its chunk depends on the count, and its prompt reads " #1" once it is 1. A memory checkpoint
+    goes on only with --memory."""
     import eval as E
     import sim
-    base = ["--data", sim_dataset, "--batch-size", "8", "--log-every", "5", "--lr", "3e-3", "--dit-lr", "3e-3"]
-    first = str(tmp_path / "box")
-    stage3_flow.main(base + ["--init", os.path.join(stage2_run, "ckpt.pt"), "--out", first, "--steps", "2",
-                             "--dit-d-model", "32", "--dit-layers", "2"])
-    grown = str(tmp_path / "memory")
-    stage3_flow.main(base + ["--init", os.path.join(first, "ckpt.pt"), "--init-stage", "stage3", "--out", grown,
-                             "--steps", "5", "--memory"])
+    grown, base = grow_a_trained_dit(sim_dataset, stage2_run, tmp_path, 5, "--memory", "--memory-prompt")
     ck = load_checkpoint(os.path.join(grown, "ckpt.pt"), "stage3")
     assert ck["dit_config"]["memory"] and ck["dit"]["memory_in.weight"].abs().sum() > 0
+    assert ck["data_config"]["memory_prompt"]
+    prompts = []
+    generate = E.generate
+    monkeypatch.setattr(E, "generate", lambda m, tok, image, state, prompt, *a, **k:
+                        prompts.append(tok.decode(prompt)) or generate(m, tok, image, state, prompt, *a, **k))
     policy = E.Policy(ck)
     env = sim.PickPlaceEnv(suite="single")
     obs, info = env.reset(seed=0)
@@ -357,6 +364,7 @@ def test_stage3_memory_grows_on_a_trained_dit_and_the_policy_counts_its_own_rele
     here = policy.chunk(obs)[0]
     policy.memory_now = 0
     assert not np.allclose(here, policy.chunk(obs)[0])
+    assert prompts[-2].endswith(" #1 @ ") and prompts[-1].endswith(info["instruction"] + " @ ")
     policy.reset(info["instruction"])
     assert policy.memory_now == 0 and policy.memory.count == 0
     with pytest.raises(SystemExit, match="release memory"):
