@@ -100,7 +100,8 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     out = str(tmp_path / "stage3")
     init = os.path.join(stage2_run, "ckpt.pt")
     args = ["--data", sim_dataset, "--init", init, "--out", out, "--lr", "1e-3", "--dit-lr", "1e-2",
-            "--log-every", "10", "--batch-size", "16", "--dit-d-model", "64", "--dit-layers", "2"]
+            "--log-every", "10", "--batch-size", "16", "--dit-d-model", "64", "--dit-layers", "2",
+            "--box-fresh", "0"]          # the flow loss alone: no fresh scenes to render (the box tests train on them)
     stage3_flow.main(args + ["--steps", "150"])
     first, last = first_last(metrics(out), "L_act_con")
     assert last < 0.7 * first, f"L_act_con: {first:.3f} -> {last:.3f}"
@@ -437,7 +438,7 @@ def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_r
     from model import build_model, load_tokenizers, vlm_losses
     init = os.path.join(stage2_run, "ckpt.pt")
     base = ["--data", sim_dataset, "--init", init, "--steps", "60", "--lr", "3e-3", "--log-every", "10",
-            "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "1"]
+            "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "1", "--box-fresh", "0"]   # no scenes to render
     losses = {}
     for qa in (0, 8):
         out = str(tmp_path / f"qa{qa}")
