@@ -268,6 +268,9 @@ PHASE_TO_SEGMENT = {"reach": "reach", "descend": "reach", "close": "grasp", "lif
                     "lower": "carry", "open": "release", "retreat": "retreat"}
 
 
+HOLD_STEPS, HOLD_LEVEL = 4, 0.3   # fingers told to close this many steps running, still this open: they hold something
+
+
 class ReleaseMemory:
     """The one memory a policy may keep (stage3_flow.py --memory; not in the paper, whose policy acts on the current
     frame alone): how many times so far its hand has held something and let it go. It is counted from the robot's
@@ -298,8 +301,6 @@ class ReleaseMemory:
             self.letting_go = self.letting_go or self.holding
             self.closed_for, self.holding = 0, False
 
-
-HOLD_STEPS, HOLD_LEVEL = 4, 0.3
 
 
 def releases(opening, close_cmd):

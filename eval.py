@@ -104,8 +104,11 @@ class Policy:
         self.memory, self.memory_now = data.ReleaseMemory(), 0
 
     def reset(self, instruction):
-        self.prompt, self.queue, self.last_state = data.prompt_ids(self.tok, instruction), [], None
-        self.instruction = instruction
+        self.queue, self.last_state = [], None
+        # the prompt per release count: " #k" in it for a --memory-prompt model, the same prompt for every count else
+        self.prompts = [data.prompt_ids(self.tok, instruction, k if self.dcfg.get("memory_prompt") else 0)
+                        for k in range(data.MAX_MEMORY + 1)]
+        self.prompt = self.prompts[0]
         self.memory, self.memory_now = data.ReleaseMemory(), 0
 
     def remember(self, obs, action=None):
@@ -141,9 +144,7 @@ class Policy:
                 noise_scale, flow_steps = 1.0, 4
             self.last_state = s
         memory = torch.tensor([self.memory_now], device=self.device) if self.reads_memory else None
-        prompt = data.prompt_ids(self.tok, self.instruction, self.memory_now) \
-            if self.dcfg.get("memory_prompt") and self.memory_now else self.prompt       # the prompt with " #k"
-        return generate(self.model, self.tok, image, state, prompt, self.mode, n_think=3, img_next=self.img_next,
+        return generate(self.model, self.tok, image, state, self.prompts[self.memory_now], self.mode, n_think=3, img_next=self.img_next,
                         dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
                         noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world, memory=memory)
 

@@ -184,13 +184,13 @@ def move_place(cam, boxes, world, place, delta):
     return boxes, world
 
 
-def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale, memory=None):
+def shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows, scale):
     """--place-shift on the rows `rows` (n,) of the demonstrations' part: the place point moved by delta ~ U(-scale,
     scale) metres in x, y, in the boxes (n, 8) and world values (n, 6) the DiT reads (its readouts' own when None),
     and the chunks relabelled for the moved goal. Returns (boxes, world, actions)."""
-    boxes = dit.boxes(cond, pad, memory).detach() if boxes is None else boxes.clone()
+    boxes = dit.boxes(cond, pad, demo["memory"]).detach() if boxes is None else boxes.clone()
     if dit.world is not None:
-        world = dit.world(cond, pad, memory).detach() if world is None else world.clone()
+        world = dit.world(cond, pad, demo["memory"]).detach() if world is None else world.clone()
     true = data.world_metres(demo["world"][rows].cpu().numpy())                         # (m, 2, 3)
     delta = np.zeros((len(true), 3))
     delta[:, :2] = (torch.rand(len(true), 2).numpy() * 2 - 1) * scale
@@ -318,7 +318,7 @@ def main(argv=None):
             rows = demo["steer"] & (torch.rand(n, device=device) < args.place_shift_frac)
             if rows.any():
                 boxes, world, demo["actions"] = shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows,
-                                                            args.place_shift, demo["memory"])
+                                                            args.place_shift)
         if args.cond_drop:               # these rows act without the VLM states: on the state and the readouts alone
             drop = torch.rand(n, 1, 1, device=device) < args.cond_drop
             cond = cond.masked_fill(drop, 0.0)
