@@ -120,11 +120,12 @@ class Args(TrainArgs):
     fourteenth round)"""
     place_shift_frac: float = 0.5
     """with --place-shift: the share of those rows that are moved"""
-    memory: bool = False
+    memory: bool = True
     """the DiT and its readouts also read how many times the hand has held something and let it go, counted from
     the robot's own opening and gripper commands (data.ReleaseMemory), so that in `long` they know which named target
     is current, which the VLM does not see (README, fifteenth and sixteenth rounds); with --init-stage stage3 it is
-    added to the trained DiT (zero-initialised). Not in the paper, whose policy acts on the current frame alone"""
+    added to the trained DiT (zero-initialised). Not in the paper, whose policy acts on the current frame alone
+    (--no-memory: off)"""
     memory_prompt: bool = False
     """the VLM's prompt says how many things the hand has let go (stage1_explicit.py --memory-prompt), from here on
     even for a VLM trained without it; on by itself for a VLM trained with it"""

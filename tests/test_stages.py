@@ -165,9 +165,10 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     model, dit = build_model(ck), ActionExpert(DiTConfig(**ck["dit_config"]))
     dit.load_state_dict(ck["dit"])
     tok, fast = load_tokenizers(ck)
-    b = data.SequenceDataset(data.load_dataset(sim_dataset), tok, fast, mode="stage3").random_batch(4)
+    b = data.SequenceDataset(data.load_dataset(sim_dataset), tok, fast, mode="stage3", memory_prompt=True,
+                             memory_targets=True).random_batch(4)
     cond, pad = stage3_flow.dit_condition(model, b)
-    flow_matching_loss(dit, b["actions"], b["state"], cond, pad).backward()
+    flow_matching_loss(dit, b["actions"], b["state"], cond, pad, memory=b["memory"]).backward()
     assert all(p.grad is None for p in dit.boxes.parameters())            # no action gradient into the readout
     assert dit.state_in.weight.grad is not None
     policy = E.Policy(ck)
@@ -287,12 +288,12 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
 
 
 def grow_a_trained_dit(sim_dataset, stage2_run, tmp_path, steps, *flags):
-    """A box-head Stage III run of 2 steps, then `steps` more from it with `flags` added (--init-stage stage3): the
+    """A box-head Stage III run of 2 steps without the release memory, then `steps` more from it with `flags` added (--init-stage stage3): the
     grown run's folder, and the arguments both runs share."""
     base = ["--data", sim_dataset, "--batch-size", "8", "--log-every", "5", "--lr", "3e-3", "--dit-lr", "3e-3"]
     first = str(tmp_path / "box")
     stage3_flow.main(base + ["--init", os.path.join(stage2_run, "ckpt.pt"), "--out", first, "--steps", "2",
-                             "--dit-d-model", "32", "--dit-layers", "2"])
+                             "--dit-d-model", "32", "--dit-layers", "2", "--no-memory"])
     grown = str(tmp_path / "grown")
     stage3_flow.main(base + ["--init", os.path.join(first, "ckpt.pt"), "--init-stage", "stage3", "--out", grown,
                              "--steps", str(steps), *flags])
@@ -370,7 +371,7 @@ def test_stage3_memory_grows_on_a_trained_dit_and_the_policy_counts_its_own_rele
     assert policy.memory_now == 0 and policy.memory.count == 0
     with pytest.raises(SystemExit, match="release memory"):
         stage3_flow.main(base + ["--init", os.path.join(grown, "ckpt.pt"), "--init-stage", "stage3", "--out",
-                                 str(tmp_path / "x"), "--steps", "2"])
+                                 str(tmp_path / "x"), "--steps", "2", "--no-memory"])
 
 
 def test_stage3_place_shift_moves_the_place_input_and_relabels_the_chunk(sim_dataset, stage2_run, tmp_path,
@@ -459,12 +460,14 @@ def sample_error(ckpt, dataset, n=64):
     model, (tok, fast) = build_model(ck).eval(), load_tokenizers(ck)
     dit = ActionExpert(DiTConfig(**ck["dit_config"])).eval()
     dit.load_state_dict(ck["dit"])
-    ds = data.SequenceDataset(data.load_dataset(dataset), tok, fast, mode="stage3")
+    ds = data.SequenceDataset(data.load_dataset(dataset), tok, fast, mode="stage3",
+                              memory_prompt=ck["data_config"]["memory_prompt"], memory_targets=dit.cfg.memory)
     b = ds.batch(np.random.default_rng(0).choice(len(ds), n, replace=False))
     torch.manual_seed(0)
     with torch.no_grad():
         cond, pad = stage3_flow.dit_condition(model, b)
-        a = euler_sample(lambda x, t: dit(x, t, b["state"], cond, pad), torch.randn_like(b["actions"]), 4)
+        a = euler_sample(lambda x, t: dit(x, t, b["state"], cond, pad, memory=b["memory"]),
+                         torch.randn_like(b["actions"]), 4)
     return float((a - b["actions"]).norm(dim=-1).mean())
 
 
