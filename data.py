@@ -32,6 +32,9 @@ meet. Training data leave out sim.HOLDOUT's combinations (split "train") so that
     python data.py --bench-batch data/single.npz                         # time to build a batch of 32
 """
 import argparse
+import collections
+import itertools
+import multiprocessing
 import os
 import time
 
@@ -113,20 +116,63 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     return ep
 
 
+def expert_episode(env, seed, noise):
+    """The expert's episode of this seed with its annotations, None if it failed."""
+    ep = record_episode(env, seed, noise)
+    if ep is not None:
+        ep.update(annotate_episode(ep))
+    return ep
+
+
+def collect_seeds(suite, split, noise, seeds):
+    """expert_episode of each seed, in one env (each reset is complete, so the order does not matter)."""
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+    out = [expert_episode(env, seed, noise) for seed in seeds]
+    env.close()
+    return out
+
+
+def expert_episodes(suite, split, noise, seed_start, workers, block=25):
+    """The expert's annotated episodes (None where it failed) of seeds seed_start, seed_start + 1, ... in order,
+    computed in blocks of seeds by `workers` processes (spawned, so that no MuJoCo or torch state is shared), a few
+    blocks ahead of the reader. Each episode depends on its seed alone, so any number of workers gives the same."""
+    if workers <= 1:
+        env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+        try:
+            for seed in itertools.count(seed_start):
+                yield expert_episode(env, seed, noise)
+        finally:
+            env.close()
+        return
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        starts, pending = itertools.count(seed_start, block), collections.deque()
+        while True:
+            while len(pending) < 2 * workers:
+                a = next(starts)
+                pending.append(pool.apply_async(collect_seeds, (suite, split, noise, range(a, a + block))))
+            yield from pending.popleft().get()
+
+
 def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True, noise=0.0, policy=None,
-            takeover=(0, 0)):
-    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated (noise: DART).
+            takeover=(0, 0), workers=1):
+    """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated (noise: DART), the
+    expert's collected by `workers` processes (the same episodes for any number).
     With a policy, each episode is a takeover (record_episode) after a number of policy steps drawn per seed from
     takeover = [low, high); the episode limit is doubled, so that the expert has its own full budget left."""
-    max_steps = 2 * sim.MAX_STEPS[suite] if policy is not None else None
-    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=max_steps)
     episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
+    if policy is None:
+        stream = expert_episodes(suite, split, noise, seed_start, workers)
+    else:
+        env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=2 * sim.MAX_STEPS[suite])
     while len(episodes) < n_episodes:
         assert seed < EVAL_SEED_START, f"training seed {seed} reached the evaluation seeds (>= {EVAL_SEED_START})"
-        steps = int(np.random.default_rng([seed, 11]).integers(*takeover)) if policy is not None else 0
-        ep = record_episode(env, seed, noise, policy, steps)
+        if policy is None:
+            ep = next(stream)
+        else:
+            ep = record_episode(env, seed, noise, policy, int(np.random.default_rng([seed, 11]).integers(*takeover)))
+            if ep is not None:
+                ep.update(annotate_episode(ep))
         if ep is not None:
-            ep.update(annotate_episode(ep))
             episodes.append(ep)
         seed += 1
         done, now = len(episodes), time.time()
@@ -135,7 +181,10 @@ def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose
             print(f"episode {done}/{n_episodes}: seed {seed - 1}, {seed - seed_start - done} failed, "
                   f"{now - t0:.1f}s, {left:.0f}s left", flush=True)
             last_print = now
-    env.close()
+    if policy is None:
+        stream.close()
+    else:
+        env.close()
     if verbose:
         steps = sum(len(ep["actions"]) for ep in episodes)
         agree = np.mean(np.concatenate([ep["segment"] == expert_segments(ep["phases"], ep["expert_target"],
@@ -879,6 +928,8 @@ def main(argv=None):
     p.add_argument("--seed-start", type=int, default=0, help="first training seed (must stay below EVAL_SEED_START)")
     p.add_argument("--dart-noise", type=float, default=0.0,
                    help="DART: std of the Gaussian noise on the executed motion (the expert's action is recorded)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="processes that run the expert (the same episodes for any number; default: 2, or 1 on one core)")
     p.add_argument("--split", default="train", choices=["train", "all"],
                    help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
     p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")
@@ -891,7 +942,9 @@ def main(argv=None):
     out = args.out or f"data/{args.suite}.npz"
     t0 = time.time()
     n = args.episodes or DEFAULT_EPISODES[args.suite]
-    episodes = collect(args.suite, n, args.seed_start, args.split, noise=args.dart_noise)
+    if args.workers < 1:
+        p.error(f"--workers {args.workers}: use 1 or more")
+    episodes = collect(args.suite, n, args.seed_start, args.split, noise=args.dart_noise, workers=args.workers)
     save_dataset(out, episodes, args.suite)
     print(f"wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB); total time {time.time() - t0:.1f}s")
 

@@ -43,6 +43,24 @@ def test_only_successful_episodes_are_kept():
     assert data.record_episode(env, 0) is None          # the expert cannot finish in 5 steps
 
 
+def test_more_workers_collect_the_same_episodes():
+    """data.py --workers k runs the expert in k spawned processes, a block of seeds each, and reads their episodes
+    back in seed order. Each episode depends on its seed alone, so two workers give what one gives."""
+    def first(workers, n=6):
+        stream = data.expert_episodes("single", "train", 0.0, 40, workers, block=2)
+        eps = [next(stream) for _ in range(n)]
+        stream.close()                                  # ends the pool
+        return eps
+    one, two = first(1), first(2)
+    assert any(ep is not None for ep in one)
+    for a, b in zip(one, two):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.keys() == b.keys() and a["seed"] == b["seed"]
+            for k in a:
+                assert np.array_equal(a[k], b[k]) if isinstance(a[k], np.ndarray) else a[k] == b[k], k
+
+
 class Fumbler:
     """A stand-in policy: goes down where it starts and closes on nothing."""
     def reset(self, instruction):
