@@ -116,20 +116,23 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     return ep
 
 
-def expert_episode(env, seed, noise):
-    """The expert's episode of this seed with its annotations, None if it failed."""
-    ep = record_episode(env, seed, noise)
-    if ep is not None:
-        ep.update(annotate_episode(ep))
-    return ep
+def annotated_episodes(env, seeds, noise=0.0, policy=None, takeover=(0, 0)):
+    """record_episode of each seed in env, annotated (None where it failed), then env closed. With a policy, each
+    seed's takeover step is drawn from takeover = [low, high). Each reset is complete, so the order does not matter."""
+    try:
+        for seed in seeds:
+            steps = int(np.random.default_rng([seed, 11]).integers(*takeover)) if policy is not None else 0
+            ep = record_episode(env, seed, noise, policy, steps)
+            if ep is not None:
+                ep.update(annotate_episode(ep))
+            yield ep
+    finally:
+        env.close()
 
 
 def collect_seeds(suite, split, noise, seeds):
-    """expert_episode of each seed, in one env (each reset is complete, so the order does not matter)."""
-    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-    out = [expert_episode(env, seed, noise) for seed in seeds]
-    env.close()
-    return out
+    """The expert's annotated episodes of these seeds (a worker's block in expert_episodes)."""
+    return list(annotated_episodes(sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split), seeds, noise))
 
 
 def expert_episodes(suite, split, noise, seed_start, workers, block=25):
@@ -138,11 +141,7 @@ def expert_episodes(suite, split, noise, seed_start, workers, block=25):
     blocks ahead of the reader. Each episode depends on its seed alone, so any number of workers gives the same."""
     if workers <= 1:
         env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-        try:
-            for seed in itertools.count(seed_start):
-                yield expert_episode(env, seed, noise)
-        finally:
-            env.close()
+        yield from annotated_episodes(env, itertools.count(seed_start), noise)
         return
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         starts, pending = itertools.count(seed_start, block), collections.deque()
@@ -159,19 +158,15 @@ def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose
     expert's collected by `workers` processes (the same episodes for any number).
     With a policy, each episode is a takeover (record_episode) after a number of policy steps drawn per seed from
     takeover = [low, high); the episode limit is doubled, so that the expert has its own full budget left."""
-    episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
     if policy is None:
         stream = expert_episodes(suite, split, noise, seed_start, workers)
     else:
         env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=2 * sim.MAX_STEPS[suite])
+        stream = annotated_episodes(env, itertools.count(seed_start), noise, policy, takeover)
+    episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
     while len(episodes) < n_episodes:
         assert seed < EVAL_SEED_START, f"training seed {seed} reached the evaluation seeds (>= {EVAL_SEED_START})"
-        if policy is None:
-            ep = next(stream)
-        else:
-            ep = record_episode(env, seed, noise, policy, int(np.random.default_rng([seed, 11]).integers(*takeover)))
-            if ep is not None:
-                ep.update(annotate_episode(ep))
+        ep = next(stream)
         if ep is not None:
             episodes.append(ep)
         seed += 1
@@ -181,10 +176,7 @@ def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose
             print(f"episode {done}/{n_episodes}: seed {seed - 1}, {seed - seed_start - done} failed, "
                   f"{now - t0:.1f}s, {left:.0f}s left", flush=True)
             last_print = now
-    if policy is None:
-        stream.close()
-    else:
-        env.close()
+    stream.close()
     if verbose:
         steps = sum(len(ep["actions"]) for ep in episodes)
         agree = np.mean(np.concatenate([ep["segment"] == expert_segments(ep["phases"], ep["expert_target"],
