@@ -532,7 +532,7 @@ class GroundingQuestions:
         the first target's place tells apart (a minimal pair); the questions are about the placed scene."""
         env = self.envs["long" if placed or pair else "single" if self.rng.random() < 0.5 else "long"]
         assert self.next_seed < EVAL_SEED_START
-        _, info = env.reset(seed=self.next_seed)
+        info = env.reset_world(seed=self.next_seed)     # it renders once things are where they go
         self.next_seed += 1
         task = info["task"]
 

@@ -302,6 +302,12 @@ class PickPlaceEnv(gym.Env):
 
     # --- gymnasium API
     def reset(self, *, seed=None, options=None):
+        info = self.reset_world(seed=seed)
+        return self._obs(), info
+
+    def reset_world(self, *, seed=None):
+        """reset without the observation: the seed's task laid out and the hand at its start, nothing rendered, for
+        callers that move things before they look (data.GroundingQuestions). Returns reset's info."""
         super().reset(seed=seed)
         self.task = sample_task(self.np_random, self.suite, self.holdout, self.split)
         mujoco.mj_resetData(self.model, self.data)
@@ -319,7 +325,7 @@ class PickPlaceEnv(gym.Env):
         self.data.ctrl[:] = [start[0], 0, start[1], 0, start[2], 0, FINGER_OPEN]
         self.setpoint, self.finger_target, self.t = start, FINGER_OPEN, 0
         mujoco.mj_forward(self.model, self.data)
-        return self._obs(), self._info(False)
+        return self._info(False)
 
     def _check_action(self, action):
         a = np.asarray(action, dtype=np.float64)

@@ -76,6 +76,21 @@ def test_same_seed_gives_identical_observations(env):
         assert np.array_equal(im1, im2) and np.array_equal(st1, st2) and ins1 == ins2
 
 
+def test_reset_world_is_reset_without_the_render(env, long_env):
+    # GroundingQuestions lays its scenes out with reset_world and renders once it has moved the hand: that must be
+    # the same world, the same task and the same random stream as reset's
+    for e, seed in ((env, 5), (long_env, 6)):
+        obs, info = e.reset(seed=seed)
+        after_reset = e.np_random.random()
+        info2 = e.reset_world(seed=seed)
+        qpos = e.data.qpos.copy()
+        assert e.np_random.random() == after_reset
+        assert info2["task"] == info["task"] and info2["instruction"] == info["instruction"]
+        assert np.array_equal(e.render(), obs["image"])
+        e.reset(seed=seed)
+        assert np.array_equal(e.data.qpos, qpos)
+
+
 def test_different_seeds_give_different_layouts_and_instructions(env):
     layouts, instructions, images = set(), set(), []
     for seed in range(8):
