@@ -394,12 +394,32 @@ def save_dataset(path, episodes, suite):
     os.replace(tmp, path)   # a crash while writing never leaves a half-written file under the real name
 
 
+_LOADED = {}     # the last datasets loaded in this process, read-only: (path, size, mtime) of each file -> arrays
+
+
 def load_dataset(path):
     """The arrays of a dataset file as a dict (plus "episode": the episode index of every step).
     Several files separated by commas ("data/single.npz,data/long.npz") are concatenated into one.
-    A missing, corrupt, truncated or wrong-version file raises with what to do."""
-    if "," in path:
-        return merge_datasets([load_dataset(p) for p in path.split(",")])
+    A missing, corrupt, truncated or wrong-version file raises with what to do.
+    A process that loads the same unchanged files again (Stage I fits its tokenizers on them, then builds its
+    sequences; eval.py --pipeline trains a dozen stages) gets the arrays of the first load, which are read-only so
+    that no caller can change them for the next."""
+    paths = path.split(",")
+    for p in paths:
+        if not os.path.exists(p):
+            raise FileNotFoundError(f"dataset {p} not found: {regenerate_hint(p)}")
+    key = tuple((os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns) for p in paths)
+    if key not in _LOADED:
+        d = merge_datasets([_load_file(p) for p in paths]) if len(paths) > 1 else _load_file(path)
+        for a in d.values():
+            a.setflags(write=False)
+        while len(_LOADED) >= 2:                      # the images are about 2 GB for the pipeline's two files
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[key] = d
+    return dict(_LOADED[key])
+
+
+def _load_file(path):
     if not os.path.exists(path):
         raise FileNotFoundError(f"dataset {path} not found: {regenerate_hint(path)}")
     try:

@@ -51,6 +51,10 @@ class Args(TrainArgs):
     """peak learning rate of the DiT group (the paper: 1e-4, 10x its VLM's 1e-5)"""
     freeze_vlm: bool = False
     """train the DiT alone on frozen VLM states"""
+    vlm_layers: int = 0
+    """train only the VLM's top this many transformer blocks and its final norm with the DiT: the vision encoder, the
+    embeddings and the blocks below stay as Stage II left them, and the backward pass stops at them, a cheaper step
+    (0: the whole VLM trains, the paper's)"""
     dit_d_model: int = 128
     """DiT width"""
     dit_layers: int = 4
@@ -262,8 +266,13 @@ def main(argv=None):
                             memory_targets=dit_cfg.memory)     # a memory readout moves on as the count does
     start = ck["step"] if args.resume else 0
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
-    if args.freeze_vlm:
+    if not 0 <= args.vlm_layers <= model.cfg.n_layer:
+        raise SystemExit(f"--vlm-layers {args.vlm_layers}: between 1 and the VLM's {model.cfg.n_layer} blocks (0: all)")
+    if args.freeze_vlm or args.vlm_layers:
         model.requires_grad_(False)
+    if args.vlm_layers and not args.freeze_vlm:
+        for part in [*model.blocks[model.cfg.n_layer - args.vlm_layers:], model.ln_f]:
+            part.requires_grad_(True)
     vlm_params = [p for p in model.parameters() if p.requires_grad]
     groups = [(list(dit.parameters()), args.dit_lr)] + ([(vlm_params, args.lr)] if vlm_params else [])
     opt = make_optimizer(groups, args.weight_decay)

@@ -382,6 +382,18 @@ def test_missing_dataset_file_says_how_to_make_it(tmp_path):
         data.load_dataset(str(tmp_path / "nope.npz"))
 
 
+def test_a_file_loaded_again_is_read_once_and_cannot_be_changed(sim_dataset, tmp_path):
+    path = str(tmp_path / "single.npz")
+    data.save_dataset(path, data.collect("single", 2, seed_start=0, verbose=False), "single")
+    a, b = data.load_dataset(path), data.load_dataset(path)
+    assert a is not b and a["images"] is b["images"]              # the same arrays, not a second read
+    with pytest.raises(ValueError, match="read-only"):
+        a["actions"][0] = 0.0
+    data.save_dataset(path, data.collect("single", 1, seed_start=5, verbose=False), "single")   # rewritten
+    c = data.load_dataset(path)
+    assert list(c["seeds"]) == [5] and list(a["seeds"]) == [0, 1]
+
+
 def test_single_and_long_files_merge_episode_by_episode(sim_dataset, tmp_path):
     long_path = str(tmp_path / "long.npz")
     data.save_dataset(long_path, data.collect("long", 2, seed_start=0, verbose=False), "long")
