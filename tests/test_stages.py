@@ -159,7 +159,9 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
                       "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3", "--box-head", "--no-place-box",
                       "--box-placed", "0"])        # the container's box (the place box: the box-teacher test below)
     first, last = first_last(metrics(out), "L_box", n=1)
-    assert last < 0.7 * first, (first, last)
+    # a fifth off in 40 steps: 0.150 -> 0.114 on an AMD EPYC, lower on an Intel Xeon (the same seeds; the two CPUs
+    # add up the matrix products in other orders). The same run with --w-box 0, L_box untrained: 0.182 -> 0.193
+    assert last < 0.8 * first, (first, last)
     ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
     assert ck["dit_config"]["box_head"] and tuple(ck["dit_config"]["state_cols"]) == (0, 1, 2, 3)
     model, dit = build_model(ck), ActionExpert(DiTConfig(**ck["dit_config"]))
