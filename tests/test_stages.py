@@ -117,6 +117,22 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     assert load_checkpoint(again, "stage3")["source_stage"] == "stage2"
 
 
+def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, stage2_run, tmp_path):
+    init = os.path.join(stage2_run, "ckpt.pt")
+    out = str(tmp_path / "top")
+    stage3_flow.main(["--data", sim_dataset, "--init", init, "--out", out, "--steps", "2", "--batch-size", "4",
+                      "--lr", "1e-2", "--dit-d-model", "32", "--dit-layers", "2", "--box-fresh", "0",
+                      "--vlm-layers", "1"])
+    before, after = load_checkpoint(init, "stage2")["model"], load_checkpoint(os.path.join(out, "ckpt.pt"),
+                                                                              "stage3")["model"]
+    top = f"blocks.{load_checkpoint(init, 'stage2')['model_config']['n_layer'] - 1}."
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith((top, "ln_f.")) for k in moved), sorted(moved)
+    assert any(k.startswith(top) for k in moved)
+    with pytest.raises(SystemExit, match="--vlm-layers"):
+        stage3_flow.main(["--data", sim_dataset, "--init", init, "--out", out, "--steps", "1", "--vlm-layers", "9"])
+
+
 def test_stage3_oracle_boxes_is_a_diagnostic_that_reads_the_true_boxes(sim_dataset, stage2_run, tmp_path):
     """--oracle-boxes: the DiT reads the true boxes of the current target and the container as 8 more state numbers.
     The policy refuses to act without them, eval.rollout hands them over, and the chunk depends on them."""
@@ -284,7 +300,7 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
     assert set(readout_at_start(E.Policy(ck), episodes=1, seed_start=0)) == {"target", "place"}
     assert not load_checkpoint(str(tmp_path / "x" / "ckpt.pt"), "stage3")["dit_config"]["place_box"]   # off
     stage3_flow.main(base + ["--out", str(tmp_path / "cb"), "--steps", "2", "--no-place-box", "--box-fresh", "0"])
-    cont = torch.as_tensor(data.load_dataset(sim_dataset)["container_bbox"])
+    cont = torch.tensor(data.load_dataset(sim_dataset)["container_bbox"])   # a copy: the loaded arrays are read-only
     for row in seen["batches"][-1]["boxes"][:, 1]:
         assert (cont - row).abs().max(1).values.min() < 1e-6             # --no-place-box: the container's box
 
