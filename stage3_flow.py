@@ -54,7 +54,8 @@ class Args(TrainArgs):
     vlm_layers: int = 0
     """train only the VLM's top this many transformer blocks and its final norm with the DiT: the vision encoder, the
     embeddings and the blocks below stay as Stage II left them, and the backward pass stops at them, a cheaper step
-    (0: the whole VLM trains, the paper's)"""
+    (0: the whole VLM trains, the paper's; 4, the vision encoder frozen: single 74 and long 49 against 93 and 81,
+    at 0.74x the step; README, eighteenth round)"""
     dit_d_model: int = 128
     """DiT width"""
     dit_layers: int = 4
