@@ -408,9 +408,9 @@ def load_dataset(path):
     for p in paths:
         if not os.path.exists(p):
             raise FileNotFoundError(f"dataset {p} not found: {regenerate_hint(p)}")
-    key = tuple((os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns) for p in paths)
+    key = tuple((os.path.abspath(p), st.st_size, st.st_mtime_ns) for p, st in ((p, os.stat(p)) for p in paths))
     if key not in _LOADED:
-        d = merge_datasets([_load_file(p) for p in paths]) if len(paths) > 1 else _load_file(path)
+        d = merge_datasets([_load_file(p) for p in paths]) if len(paths) > 1 else _load_file(paths[0])
         for a in d.values():
             a.setflags(write=False)
         while len(_LOADED) >= 2:                      # the images are about 2 GB for the pipeline's two files
@@ -420,8 +420,7 @@ def load_dataset(path):
 
 
 def _load_file(path):
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"dataset {path} not found: {regenerate_hint(path)}")
+    """One existing dataset file, checked (load_dataset's work for each of its files)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}

@@ -271,8 +271,8 @@ def main(argv=None):
         raise SystemExit(f"--vlm-layers {args.vlm_layers}: between 1 and the VLM's {model.cfg.n_layer} blocks (0: all)")
     if args.freeze_vlm or args.vlm_layers:
         model.requires_grad_(False)
-    if args.vlm_layers and not args.freeze_vlm:
-        for part in [*model.blocks[model.cfg.n_layer - args.vlm_layers:], model.ln_f]:
+        trained = [] if args.freeze_vlm else [*model.blocks[model.cfg.n_layer - args.vlm_layers:], model.ln_f]
+        for part in trained:
             part.requires_grad_(True)
     vlm_params = [p for p in model.parameters() if p.requires_grad]
     groups = [(list(dit.parameters()), args.dit_lr)] + ([(vlm_params, args.lr)] if vlm_params else [])

@@ -123,9 +123,9 @@ def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, st
     stage3_flow.main(["--data", sim_dataset, "--init", init, "--out", out, "--steps", "2", "--batch-size", "4",
                       "--lr", "1e-2", "--dit-d-model", "32", "--dit-layers", "2", "--box-fresh", "0",
                       "--vlm-layers", "1"])
-    before, after = load_checkpoint(init, "stage2")["model"], load_checkpoint(os.path.join(out, "ckpt.pt"),
-                                                                              "stage3")["model"]
-    top = f"blocks.{load_checkpoint(init, 'stage2')['model_config']['n_layer'] - 1}."
+    ck = load_checkpoint(init, "stage2")
+    before, after = ck["model"], load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")["model"]
+    top = f"blocks.{ck['model_config']['n_layer'] - 1}."
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert moved and all(k.startswith((top, "ln_f.")) for k in moved), sorted(moved)
     assert any(k.startswith(top) for k in moved)
