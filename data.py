@@ -135,6 +135,9 @@ def collect_seeds(suite, split, noise, seeds):
     return list(annotated_episodes(sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split), seeds, noise))
 
 
+SPAWN_MIN = 100     # episodes; 50 `single` ones took 9.5 s in one process and 11.0 s in two, 100 took 13.0 and 11.2
+
+
 def expert_episodes(suite, split, noise, seed_start, workers, block=25):
     """The expert's annotated episodes (None where it failed) of seeds seed_start, seed_start + 1, ... in order,
     computed in blocks of seeds by `workers` processes (spawned, so that no MuJoCo or torch state is shared), a few
@@ -159,7 +162,8 @@ def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose
     With a policy, each episode is a takeover (record_episode) after a number of policy steps drawn per seed from
     takeover = [low, high); the episode limit is doubled, so that the expert has its own full budget left."""
     if policy is None:
-        stream = expert_episodes(suite, split, noise, seed_start, workers)
+        # a spawned worker first imports torch and MuJoCo (seconds): below SPAWN_MIN episodes one process is faster
+        stream = expert_episodes(suite, split, noise, seed_start, workers if n_episodes >= SPAWN_MIN else 1)
     else:
         env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=2 * sim.MAX_STEPS[suite])
         stream = annotated_episodes(env, itertools.count(seed_start), noise, policy, takeover)
@@ -940,7 +944,8 @@ def main(argv=None):
     p.add_argument("--dart-noise", type=float, default=0.0,
                    help="DART: std of the Gaussian noise on the executed motion (the expert's action is recorded)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="processes that run the expert (the same episodes for any number; default: 2, or 1 on one core)")
+                   help="processes that run the expert (the same episodes for any number; default: 2, or 1 on one core; "
+                        f"one below {SPAWN_MIN} episodes)")
     p.add_argument("--split", default="train", choices=["train", "all"],
                    help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
     p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")

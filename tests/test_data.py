@@ -43,6 +43,18 @@ def test_only_successful_episodes_are_kept():
     assert data.record_episode(env, 0) is None          # the expert cannot finish in 5 steps
 
 
+def test_a_few_episodes_are_collected_in_this_process_whatever_the_workers(monkeypatch):
+    """Spawning a worker costs seconds (it imports torch and MuJoCo), more than a few episodes take, so collect runs
+    fewer than data.SPAWN_MIN episodes in its own process."""
+    def no_spawn(*a, **kw):
+        raise AssertionError("a process pool was started for a few episodes")
+    monkeypatch.setattr(data.multiprocessing, "get_context", no_spawn)
+    eps = data.collect("single", 2, seed_start=0, verbose=False, workers=2)
+    assert len(eps) == 2
+    with pytest.raises(AssertionError, match="process pool"):
+        next(data.expert_episodes("single", "train", 0.0, 0, 2))
+
+
 def test_more_workers_collect_the_same_episodes():
     """data.py --workers k runs the expert in k spawned processes, a block of seeds each, and reads their episodes
     back in seed order. Each episode depends on its seed alone, so two workers give what one gives."""

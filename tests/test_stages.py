@@ -30,9 +30,9 @@ def stage1_run(sim_dataset, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("runs") / "stage1")
     # no grounding questions here (they slow a tiny model's first hundreds of steps); test_stage1_grounding_questions
     # trains on them
-    # 600 steps: at 400 this tiny model had only begun to read its image (L_bbox 0.693 own against 0.720 shuffled,
-    # and 1.5% apart on data of a slightly changed sim); at 600, 0.483 against 0.552
-    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "600", "--lr", "3e-3", "--log-every", "10",
+    # 500 steps: at 400 this tiny model had only begun to read its image (L_bbox 0.726 own against 0.744 shuffled on an
+    # AMD EPYC); at 500, 0.551 against 0.630, as far apart as at 600 (0.483 against 0.552 on an Intel Xeon)
+    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "500", "--lr", "3e-3", "--log-every", "10",
                           "--qa-batch", "0", *SMALL])
     return out
 
@@ -48,7 +48,7 @@ def stage2_run(sim_dataset, stage1_run):
 
 def test_stage1_every_loss_term_falls(stage1_run):
     rows = metrics(stage1_run)
-    assert rows[-1]["step"] == 600
+    assert rows[-1]["step"] == 500
     for key, ratio in (("L_cot", 0.6), ("L_act_dis", 0.75), ("L_vis", 0.75), ("L_ground", 0.5)):
         first, last = first_last(rows, key)
         assert last < ratio * first, f"{key}: {first:.3f} -> {last:.3f}"
@@ -66,8 +66,10 @@ def test_stage1_bbox_is_read_from_the_image(stage1_run):
 
 def test_stage1_grounding_questions_loss_falls(sim_dataset, tmp_path):
     out = str(tmp_path / "stage1_qa")
-    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "120", "--lr", "3e-3", "--log-every", "10",
-                          "--qa-batch", "8", *SMALL])
+    # 80 steps, 4 demonstrations a step besides the 8 questions: L_qa 4.86 -> 1.49 on an AMD EPYC (-> 1.42 with 16
+    # demonstrations, 4 s slower), where the test asks for half
+    stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "80", "--lr", "3e-3", "--log-every", "10",
+                          "--qa-batch", "8", *SMALL, "--batch-size", "4"])
     first, last = first_last(metrics(out), "L_qa")
     assert last < 0.5 * first, f"L_qa: {first:.3f} -> {last:.3f}"
 
@@ -102,7 +104,8 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     args = ["--data", sim_dataset, "--init", init, "--out", out, "--lr", "1e-3", "--dit-lr", "1e-2",
             "--log-every", "10", "--batch-size", "16", "--dit-d-model", "64", "--dit-layers", "2",
             "--box-fresh", "0"]          # the flow loss alone: no fresh scenes to render (the box tests train on them)
-    stage3_flow.main(args + ["--steps", "150"])
+    # 100 steps, from a 600-step Stage I on an AMD EPYC: L_act_con 1.20 -> 0.64, sample error 1.10 against 2.36
+    stage3_flow.main(args + ["--steps", "100"])
     first, last = first_last(metrics(out), "L_act_con")
     assert last < 0.7 * first, f"L_act_con: {first:.3f} -> {last:.3f}"
     trained = sample_error(os.path.join(out, "ckpt.pt"), sim_dataset)
@@ -456,7 +459,7 @@ def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_r
     import data
     from model import build_model, load_tokenizers, vlm_losses
     init = os.path.join(stage2_run, "ckpt.pt")
-    base = ["--data", sim_dataset, "--init", init, "--steps", "60", "--lr", "3e-3", "--log-every", "10",
+    base = ["--data", sim_dataset, "--init", init, "--steps", "40", "--lr", "3e-3", "--log-every", "10",
             "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "1", "--box-fresh", "0"]   # no scenes to render
     losses = {}
     for qa in (0, 8):
