@@ -30,8 +30,8 @@ def stage1_run(sim_dataset, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("runs") / "stage1")
     # no grounding questions here (they slow a tiny model's first hundreds of steps); test_stage1_grounding_questions
     # trains on them
-    # 500 steps: at 400 this tiny model had only begun to read its image (L_bbox 0.726 own against 0.744 shuffled on an
-    # AMD EPYC); at 500, 0.551 against 0.630, as far apart as at 600 (0.483 against 0.552 on an Intel Xeon)
+    # 500 steps: at 400 this tiny model had only begun to read its image (L_bbox 0.693 own against 0.720 shuffled); at
+    # 500, 0.551 against 0.630 on an AMD EPYC, as far apart as at 600 (0.483 against 0.552 on an Intel Xeon)
     stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "500", "--lr", "3e-3", "--log-every", "10",
                           "--qa-batch", "0", *SMALL])
     return out
