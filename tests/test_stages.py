@@ -459,6 +459,7 @@ def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_r
     import data
     from model import build_model, load_tokenizers, vlm_losses
     init = os.path.join(stage2_run, "ckpt.pt")
+    # 40 steps: with the questions L_qa ends at 0.16x the one without on an AMD EPYC (from a 600-step Stage I)
     base = ["--data", sim_dataset, "--init", init, "--steps", "40", "--lr", "3e-3", "--log-every", "10",
             "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "1", "--box-fresh", "0"]   # no scenes to render
     losses = {}
