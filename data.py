@@ -412,7 +412,8 @@ def load_dataset(path):
     for p in paths:
         if not os.path.exists(p):
             raise FileNotFoundError(f"dataset {p} not found: {regenerate_hint(p)}")
-    key = tuple((os.path.abspath(p), st.st_size, st.st_mtime_ns) for p, st in ((p, os.stat(p)) for p in paths))
+    stats = [os.stat(p) for p in paths]
+    key = tuple((os.path.abspath(p), st.st_size, st.st_mtime_ns) for p, st in zip(paths, stats))
     if key not in _LOADED:
         d = merge_datasets([_load_file(p) for p in paths]) if len(paths) > 1 else _load_file(paths[0])
         for a in d.values():
@@ -424,7 +425,7 @@ def load_dataset(path):
 
 
 def _load_file(path):
-    """One existing dataset file, checked (load_dataset's work for each of its files)."""
+    """The arrays of one dataset file that load_dataset has found to exist, checked for version and completeness."""
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
