@@ -27,7 +27,7 @@ Seeds: training episodes use seeds 0, 1, 2, ... (`--seed-start`; an episode the 
 seed is used); evaluation uses seeds from EVAL_SEED_START = 1_000_000 upward. collect() asserts that the ranges never
 meet. Training data leave out sim.HOLDOUT's combinations (split "train") so that eval.py can test generalisation.
 
-    python data.py --suite single --out data/single.npz    # 600 episodes: collect, annotate, write one .npz
+    python data.py --suite single --out data/single.npz    # 2400 episodes: collect, annotate, write one .npz
     python data.py --fast-report data/single.npz                         # FAST tokens per chunk vs H x D
     python data.py --bench-batch data/single.npz                         # time to build a batch of 32
 """
@@ -662,7 +662,8 @@ def place_bboxes(d):
 
 def world_points(target, place):
     """(..., 3) and (..., 3) in metres -> the "world" label (..., 2, 3): the current target's centre and where it goes,
-    each normalised as the end effector's state (normalize_state), so that the DiT reads them in the state's frame."""
+    each mapped to [0, 1] by the workspace limits of the state (normalize_state maps the same limits to [-1, 1]; the
+    readout's sigmoid gives [0, 1]), so that the DiT reads them in the state's frame (model.world_offsets)."""
     low, high = np.array(STATE_STATS["low"][:3]), np.array(STATE_STATS["high"][:3])
     return ((np.stack([target, place], -2) - low) / (high - low)).astype(np.float32)
 

@@ -172,7 +172,7 @@ def box_scores(pairs):
 
 
 @torch.no_grad()
-def bbox_at_start(policy, suite="single", episodes=100, split="train"):
+def bbox_at_start(policy, suite="single", episodes=100, split="train", seed_start=data.EVAL_SEED_START):
     """Grounding before anything has moved: on `episodes` evaluation seeds, decode the explicit CoT of a Stage I model
     (policy: an eval.Policy in explicit mode) at t = 0 and compare its BBox with env.bbox of the first target; and ask
     it "where is the {first distractor object}" (a grounding question, data.GroundingQuestions) and compare with that
@@ -182,7 +182,7 @@ def bbox_at_start(policy, suite="single", episodes=100, split="train"):
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
     target, asked, distractor = [], [], []
     for i in range(episodes):
-        obs, info = env.reset(seed=data.EVAL_SEED_START + i)
+        obs, info = env.reset(seed=seed_start + i)
         task = info["task"]
         policy.reset(info["instruction"])
         target.append((parse_bbox(policy.chunk(obs)[1]), env.bbox(task.targets[0])))
@@ -492,7 +492,7 @@ class ExpertPolicy:
 
 
 @torch.no_grad()
-def subtask_at_start(policy, suite="long", episodes=100, split="train"):
+def subtask_at_start(policy, suite="long", episodes=100, split="train", seed_start=data.EVAL_SEED_START):
     """Does the CoT start with the right object? On `episodes` evaluation seeds at t = 0, decode the explicit CoT
     (policy: an eval.Policy in explicit mode, or anything with reset(instruction) and query(obs) -> {"cot"}) and
     read its Subtask: it names the first target alone ('first'), the second alone ('second', in `long`), or
@@ -501,7 +501,7 @@ def subtask_at_start(policy, suite="long", episodes=100, split="train"):
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
     counts = dict.fromkeys(("first", "second", "other"), 0)
     for i in range(episodes):
-        obs, info = env.reset(seed=data.EVAL_SEED_START + i)
+        obs, info = env.reset(seed=seed_start + i)
         task = info["task"]
         policy.reset(info["instruction"])
         counts[named_target(task, policy.query(obs)["cot"])] += 1

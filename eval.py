@@ -82,7 +82,7 @@ class Policy:
             raise ValueError(f"mode {mode!r}: use auto, explicit, latent or nocot")
         # "nocot" at inference drops img_next too (paper); a model trained without CoT keeps its own format
         self.img_next = self.dcfg["img_next"] and not (self.mode == "nocot" and trained != "nocot")
-        self.exec_horizon, self.device = exec_horizon or EXEC_HORIZON, device
+        self.exec_horizon, self.device = EXEC_HORIZON if exec_horizon is None else exec_horizon, device
         if not 1 <= self.exec_horizon <= self.dcfg["horizon"]:
             raise ValueError(f"exec_horizon {self.exec_horizon}: use 1 .. {self.dcfg['horizon']} (the chunk length)")
         self.gen, self.noise_scale = torch.Generator(device="cpu").manual_seed(seed), noise_scale
@@ -356,11 +356,12 @@ def placements(policy, episodes=100, seed_start=None, split="train"):
     return {"k": wins, "n": episodes, "releases": release_scores(watch.releases)}
 
 
-def readout_in_loop(ckpt, driver="policy", suite="long", episodes=50, seed_start=None, split="train"):
+def readout_in_loop(ckpt, driver="policy", suite="long", episodes=50, seed_start=None, split="train", **policy_kw):
     """How right the box (and world) readouts of a --box-head Stage III ckpt are at the states an episode reaches,
     per phase (diagnostics.ReadoutWatch): driver "policy" lets the policy act on its own readouts (closed loop),
-    "expert" lets the scripted expert act and only reads. Returns {"scores": readout_scores, "k": successes, "n"}."""
-    reader, env = Policy(ckpt), sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split)
+    "expert" lets the scripted expert act and only reads. policy_kw: Policy's settings (exec_horizon, noise_scale,
+    ...). Returns {"scores": readout_scores, "k": successes, "n"}."""
+    reader, env = Policy(ckpt, **policy_kw), sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split)
     watch = ReadoutWatch(reader if driver == "policy" else ExpertPolicy(env), reader, env,
                          every=reader.exec_horizon)
     start = data.EVAL_SEED_START if seed_start is None else seed_start
@@ -412,6 +413,16 @@ def latency(policies, n_calls=50, seed=0, threads=None):
 # ----------------------------------------------------------------------------------------------------------------
 # Tables
 # ----------------------------------------------------------------------------------------------------------------
+def first_episodes(r, n, seed_start):
+    """A success_rate result cut to its first n episodes (seeds seed_start .. seed_start + n - 1): the clean cell
+    of a table whose other cells played those n, so that each row compares the same episodes."""
+    if n >= r["n"]:
+        return r
+    failed = [s for s in r["failed"] if s < seed_start + n]
+    return {"rate": (n - len(failed)) / n, "ci": wilson(n - len(failed), n), "n": n, "k": n - len(failed),
+            "failed": failed}
+
+
 def pct(r):
     return f"{100 * r['rate']:.1f} [{100 * r['ci'][0]:.0f}, {100 * r['ci'][1]:.0f}] (n={r['n']})"
 
@@ -449,13 +460,15 @@ class Budget:
     robust_eval: int = 50
     latency_calls: int = 50
     bbox_eval: int = 100            # evaluation seeds for the t = 0 BBox IoU
+    reliance_samples: int = 128     # training samples for the image reliance of the Stage I model
     max_steps: int = 0              # episode step limit (0: the suite's own, sim.MAX_STEPS)
     quick: bool = False
 
 
 QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, s2=3, s3=8, eval_single=2, eval_long=1,
                       eval_holdout=1, eval_modes=1, abl_s1=4, abl_s2=2, abl_s3=4, abl_eval=1, robust_eval=1,
-                      latency_calls=3, bbox_eval=2, max_steps=16, quick=True)
+                      latency_calls=3, bbox_eval=2, reliance_samples=16, max_steps=16,
+                      quick=True)
 
 
 class Timer:
@@ -539,12 +552,13 @@ def run_ablations(root, B, timer, evaluate):
     return out
 
 
-def main_policies(runs):
-    """The main run's policies, one per inference mode, for the modes table and the latency benchmark."""
-    return {"LaRA: latent thinking + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt"),
+def main_policies(runs, **dit_kw):
+    """The main run's policies, one per inference mode, for the modes table and the latency benchmark. dit_kw: the
+    DiT's sampler (noise_scale, flow_steps) for the two Stage III modes."""
+    return {"LaRA: latent thinking + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt", **dit_kw),
             "latent thinking + FAST tokens (Stage II)": Policy(f"{runs}/stage2/ckpt.pt"),
             "explicit CoT text + FAST tokens (Stage I)": Policy(f"{runs}/stage1/ckpt.pt"),
-            "no CoT at inference + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt", mode="nocot")}
+            "no CoT at inference + DiT (Stage III)": Policy(f"{runs}/stage3/ckpt.pt", mode="nocot", **dit_kw)}
 
 
 def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps=None, split="train", perturb=None):
@@ -589,8 +603,9 @@ def pipeline(args):
     # the main run's model with and without thinking: the ablation-budget models do not act (0 clean), so their
     # perturbed cells could only read 0 too
     nocot = "no CoT at inference + DiT (Stage III)"
-    robust_pols = {"LaRA (main run)": (lara, S["single"]),
-                   "no CoT at inference + DiT (main run)": (pols[nocot], modes[nocot])}
+    robust_pols = {"LaRA (main run)": (lara, first_episodes(S["single"], B.robust_eval, seed0)),
+                   "no CoT at inference + DiT (main run)": (pols[nocot], first_episodes(modes[nocot], B.robust_eval,
+                                                                                         seed0))}
     robust = {}
     for pname, (p, clean) in robust_pols.items():
         for qname, fn in perturbations(64).items():
@@ -600,9 +615,9 @@ def pipeline(args):
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
              for name, ck in (("with EMA (tau_v = 0.99)", f"{root}/runs/ablations/stage1_full/ckpt.pt"),
                               ("without EMA (tau_v = 0)", f"{root}/runs/ablations/no_ema/stage1/ckpt.pt"))}
-    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, 16 if B.quick else 128)
+    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
     explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
-    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval)
+    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval, "train", seed0)
     timer.run("grounding: attention figure", lambda: attention_png(
         f"{res_dir}/bbox_attention.png", bbox_attention(explicit, range(seed0, seed0 + 6))))
     role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
@@ -618,7 +633,7 @@ def pipeline(args):
         json.dump({"success": S, "latency": lat, "times": timer.times}, f, indent=1, default=str)
     print(f"\nwrote {res_dir}/summary.md in {time.time() - timer.t0:.0f} s")
     if args.update_readme:
-        update_readme("README.md", summary)
+        update_readme(os.path.join(root, "README.md"), summary)   # the README beside results/, whose figures it links
     return S
 
 
@@ -703,9 +718,9 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
                       ("train w/ CoT, infer w/o CoT", pct(abl["LaRA, infer w/o CoT"]["result"])),
                       ("train w/ CoT, infer w/ CoT", pct(abl[LARA_ABL]["result"]))]), ""]
     out += ["## Does the policy look at the image?", "",
-            "The main Stage I model's losses on 128 training samples with their own images and with the images "
-            "shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and L_reasoning are "
-            "L_cot's parts. A loss that rises with shuffled images is one that the image answers "
+            f"The main Stage I model's losses on {B.reliance_samples} training samples with their own images and "
+            "with the images shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and "
+            "L_reasoning are L_cot's parts. A loss that rises with shuffled images is one that the image answers "
             "(`eval.image_reliance`, also printed at the end of every Stage I run):", "",
             md_table(["loss", "own images", "shuffled images", "shuffled / own"],
                      [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
@@ -803,7 +818,8 @@ class Args:
     (what a perfect readout would give it)"""
     failures: str = ""
     """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
-    they fail, not only at the numbers; the episodes are replayed, which gives the same ones at --noise-scale 0)"""
+    they fail, not only at the numbers; the episodes are replayed, which gives the same ones when the policy is
+    deterministic: --noise-scale 0 and --unstick 0, the defaults; else the captions say how each replay went)"""
     latency: bool = False
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50
@@ -847,16 +863,42 @@ class Args:
     """torch CPU threads"""
 
 
+# The policy's settings. Each command says which of them it reads; one set away from its default that the command
+# does not read stops it, instead of being ignored.
+POLICY_FLAGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble", "perturb")
+
+
+def policy_kwargs(args):
+    """The Policy settings of the command line (all of POLICY_FLAGS but perturb, which acts on the observations)."""
+    return {k: getattr(args, k) for k in POLICY_FLAGS if k != "perturb"}
+
+
+def refuse_unread(args, command, reads=()):
+    flag = lambda k: "--" + k.replace("_", "-")
+    unread = [flag(k) for k in POLICY_FLAGS if k not in reads and getattr(args, k) != getattr(Args(), k)]
+    if unread:
+        raise SystemExit(f"{command} does not read {', '.join(unread)}" +
+                         (f" (of the policy's settings it reads {', '.join(map(flag, reads))})" if reads else ""))
+
+
 def main(argv=None):
     args = parse_config(Args, argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    acting = tuple(k for k in POLICY_FLAGS if k != "perturb")
+    command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
+                                "place_gain", "placements", "takeover", "bench_model") if getattr(args, f)), None)
+    if command is not None:
+        refuse_unread(args, f"--{command.replace('_', '-')}",
+                      {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
+                       "readout_loop": acting, "placements": acting}.get(command, ()))
     if args.pipeline:
         if args.quick:
             args = replace(args, update_readme=False)
         return pipeline(args)
     if args.latency:
-        lat = latency(main_policies(f"{args.root}/runs"), args.latency_calls, threads=args.threads)
+        lat = latency(main_policies(f"{args.root}/runs", noise_scale=args.noise_scale, flow_steps=args.flow_steps),
+                      args.latency_calls, threads=args.threads)
         for name, r in lat.items():
             print(f"{name}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms over {r['n']} calls")
         return lat
@@ -868,14 +910,15 @@ def main(argv=None):
         for k, v in image_reliance(args.ckpt, args.data).items():
             print(f"{k}: own images {v['own']:.3f}, shuffled {v['shuffled']:.3f} ({v['shuffled'] / v['own']:.2f}x)")
         explicit = Policy(args.ckpt, mode="explicit")
-        for k, v in bbox_at_start(explicit, args.suite, args.episodes, args.split).items():
+        start = data.EVAL_SEED_START + args.seed
+        for k, v in bbox_at_start(explicit, args.suite, args.episodes, args.split, start).items():
             print(f"t = 0 BBox of the {k}: mean IoU {v['iou']:.3f}, IoU >= 0.5 in {100 * v['hit']:.0f}%, "
                   f"centre error {v['centre_err']:.3f} (n = {v['n']})")
-        v = subtask_at_start(explicit, args.suite, args.episodes, args.split)
+        v = subtask_at_start(explicit, args.suite, args.episodes, args.split, start)
         print(f"t = 0 Subtask names the first target in {100 * v['first']:.0f}%, the second in "
               f"{100 * v['second']:.0f}%, something else in {100 * v['other']:.0f}% (n = {v['n']})")
         if args.suite == "long":
-            for k, v in subtask_after_first(explicit, args.episodes, split=args.split).items():
+            for k, v in subtask_after_first(explicit, args.episodes, seed_start=start, split=args.split).items():
                 print(f"the expert has placed the first target (+{k} steps): the Subtask names the second in "
                       f"{100 * v['second']:.0f}%, the first again in {100 * v['first']:.0f}%, something else in "
                       f"{100 * v['other']:.0f}% (n = {v['n']})")
@@ -905,7 +948,7 @@ def main(argv=None):
         res = {}
         for driver in ("expert", "policy"):
             r = res[driver] = readout_in_loop(args.ckpt, driver, args.suite, args.episodes,
-                                              data.EVAL_SEED_START + args.seed, args.split)
+                                              data.EVAL_SEED_START + args.seed, args.split, **policy_kwargs(args))
             print(f"{args.ckpt} readouts while the {driver} acts ({r['k']}/{r['n']} successes); median (90th "
                   f"percentile) centre errors of the boxes in image widths, of the world points in cm (x, y):")
             for phase, v in r["scores"].items():
@@ -917,7 +960,7 @@ def main(argv=None):
         path = next((p for p in args.data.split(",") if "long" in os.path.basename(p)), args.data)
         return place_gain_report(Policy(args.ckpt), path, label=args.ckpt)
     if args.placements:
-        policy = "expert" if args.ckpt == "expert" else Policy(args.ckpt, true_boxes=args.true_boxes)
+        policy = "expert" if args.ckpt == "expert" else Policy(args.ckpt, **policy_kwargs(args))
         r = placements(policy, args.episodes, data.EVAL_SEED_START + args.seed, args.split)
         print(f"{args.ckpt}{' (true boxes)' if args.true_boxes else ''} on long: {r['k']}/{r['n']} successes")
         for i, v in r["releases"].items():
@@ -934,16 +977,14 @@ def main(argv=None):
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:
         print(f"python eval.py --bench-model --bench-data {args.bench_data} --threads {args.threads}  ({machine_line()})")
-        res = bench_model(args.bench_data, n_calls=args.latency_calls, threads=args.threads, flow_steps=FLOW_STEPS)
+        res = bench_model(args.bench_data, n_calls=args.latency_calls, threads=args.threads, flow_steps=args.flow_steps)
         for k, v in res.items():
             print(f"  {k}: {v:.2f}" if isinstance(v, float) else f"  {k}: {v}")
         return res
     perturb = {k.split(" ")[0]: fn for k, fn in perturbations(64).items()}
     if args.perturb not in perturb:
         raise SystemExit(f"--perturb {args.perturb!r}: use one of {', '.join(perturb)}")
-    policy = Policy(args.ckpt, mode=args.mode, exec_horizon=args.exec_horizon, noise_scale=args.noise_scale,
-                    flow_steps=args.flow_steps, true_boxes=args.true_boxes, unstick=args.unstick,
-                    ensemble=args.ensemble)
+    policy = Policy(args.ckpt, **policy_kwargs(args))
     r = success_rate(policy, args.suite, args.episodes, split=args.split, perturb=perturb[args.perturb],
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")
@@ -955,6 +996,8 @@ def main(argv=None):
         captions = rollout_strip(policy, args.failures, seeds, [args.suite] * len(seeds), every=4, max_frames=40,
                                  split=args.split, perturb=perturb[args.perturb])
         print(f"wrote {args.failures}, every 4th frame of the first {len(seeds)} failed episodes, top to bottom:")
+        if args.noise_scale or args.unstick:
+            print("  (replayed with fresh noise, so an episode may have gone otherwise than in the evaluation)")
         print("\n".join(f"  {c}" for c in captions))
     return r
 

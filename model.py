@@ -728,11 +728,13 @@ WORLD_UNIT = 0.1    # metres: the world offsets the DiT reads are in tenths of a
 
 
 def world_offsets(world, ee, span):
-    """world (B, 6): the target's centre and where it goes, ee (B, 3): the hand, all normalised as the state ->
-    (B, 6): target - hand and place - target in units of WORLD_UNIT. These are what the expert steers by: it reaches
-    along the first and carries along the second (the object sits in the fingers where it sits)."""
+    """world (B, 6): the target's centre and where it goes, in [0, 1] of the workspace (data.world_points); ee (B, 3):
+    the hand as the normalised state, in [-1, 1] -> (B, 6): target - hand and place - target in units of WORLD_UNIT.
+    These are what the expert steers by: it reaches along the first and carries along the second (the object sits in
+    the fingers where it sits)."""
     span = torch.as_tensor(span, dtype=ee.dtype, device=ee.device) / WORLD_UNIT
-    return torch.cat([(world[:, :3] - ee) * span, (world[:, 3:] - world[:, :3]) * span], 1)
+    hand = (ee + 1) / 2                                  # the state's [-1, 1] -> the world points' [0, 1]
+    return torch.cat([(world[:, :3] - hand) * span, (world[:, 3:] - world[:, :3]) * span], 1)
 
 
 class ActionExpert(nn.Module):

@@ -363,10 +363,12 @@ def save_on_rank0(path, stage, **parts):
         save_checkpoint(path, stage, **parts)
 
 
-def build_dataset(path, mode, tok, fast, dcfg, place_box=False, memory_targets=False):
-    """The sequences of one stage/variant of a dataset file (see data.SequenceDataset); dcfg = data_config(...)."""
+def build_dataset(path, mode, tok, fast, dcfg, place_box=False, memory_targets=False, actions=None):
+    """The sequences of one stage/variant of a dataset file (see data.SequenceDataset); dcfg = data_config(...).
+    actions: put " Action:" FAST [EOS] in (None: in every mode but "stage3")."""
     return data.SequenceDataset(data.load_dataset(path), tok, fast, mode=mode, img_next=dcfg["img_next"],
-                                actions=(mode != "stage3"), horizon=dcfg["horizon"], future=dcfg["future"],
+                                actions=(mode != "stage3") if actions is None else actions, horizon=dcfg["horizon"],
+                                future=dcfg["future"],
                                 place_box=place_box, memory_prompt=dcfg.get("memory_prompt", False),
                                 memory_targets=memory_targets)
 
@@ -386,6 +388,8 @@ def data_config(args):
 # ----------------------------------------------------------------------------------------------------------------
 def derangement(n, seed=0):
     """A permutation of 0 .. n-1 without fixed points (a cyclic shift by 1 .. n-1): every sample gets another's."""
+    if n < 2:
+        raise ValueError(f"a shuffle across the batch needs at least 2 samples, got {n}: one would keep its own")
     shift = 1 + torch.randint(0, max(n - 1, 1), (1,), generator=torch.Generator().manual_seed(seed))
     return (torch.arange(n) + shift) % n
 
@@ -402,26 +406,28 @@ def image_reliance(ck, dataset, n=128, seed=0):
     shuffled across the batch (instruction, state and CoT text kept): L_cot, each CoT part's share (L_subtask, L_bbox,
     L_reasoning) and L_act_dis. Equal numbers mean the image is ignored; a loss that rises with shuffled images is one
     the image answers. ck: a checkpoint path or dict, or a (model, tok, fast, data_config) tuple (Stage I's log);
-    dataset: a path, a loaded dataset, or a data.GroundingQuestions (then n questions about fresh scenes)."""
+    dataset: a path, a loaded dataset, or a data.GroundingQuestions (then n questions about fresh scenes). A model
+    trained without CoT (--cot none) is scored on its own sequences, by L_act_dis alone."""
     if isinstance(ck, tuple):
         model, tok, fast, dcfg = ck
     else:
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         model, (tok, fast), dcfg = build_model(ck), load_tokenizers(ck), ck["data_config"]
+    explicit = dcfg.get("cot", "explicit") == "explicit"   # a --cot none model is measured on its own sequences
     was_training = model.training
     model.eval()
     if isinstance(dataset, data.GroundingQuestions):     # questions about fresh scenes: nothing to memorise
         b = dataset.batch(n)
     else:
         d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
-        ds = data.SequenceDataset(d, tok, fast, mode="stage1", img_next=dcfg["img_next"], horizon=dcfg["horizon"],
-                                  memory_prompt=dcfg.get("memory_prompt", False))
+        ds = data.SequenceDataset(d, tok, fast, mode="stage1" if explicit else "nocot", img_next=dcfg["img_next"],
+                                  horizon=dcfg["horizon"], memory_prompt=dcfg.get("memory_prompt", False))
         b = ds.random_batch(n, seed)
     b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
     own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))
     model.train(was_training)
-    return {k: {"own": own[k].item(), "shuffled": shuf[k].item()}
-            for k in ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if k in own}
+    keys = ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if explicit else ("L_act_dis",)
+    return {k: {"own": own[k].item(), "shuffled": shuf[k].item()} for k in keys if k in own}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -458,6 +464,9 @@ def main(argv=None):
         model = LaRAVLA(ModelConfig(vocab_size=tok.vocab_size, d_model=args.d_model, n_layer=args.n_layer,
                                     n_head=args.n_head, n_vis=args.n_vis, tau_v=args.tau_v,
                                     film=args.film)).to(device)
+    differ = {k: v for k, v in ck["data_config"].items() if data_config(args).get(k) != v} if args.resume else {}
+    if differ:                   # a resumed run must go on with the sequences it trained on
+        raise SystemExit(f"--resume: {ckpt_path} was trained with {differ}; resume with the same data flags")
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,

@@ -244,11 +244,17 @@ def main(argv=None):
         box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head,
         memory=args.memory)
     grow = {}                            # parts added to a trained DiT: a world readout, the release memory
+    loaded = ckpt_path if args.resume else args.init
     for flag, what in (("world_head", "a world readout"), ("memory", "the release memory")):
+        opt = flag.replace("_", "-")
         if warm and getattr(args, flag) and not getattr(dit_cfg, flag):
+            if args.resume:              # its optimizer state has no slots for the new parameters
+                off = f"--no-{opt}" if getattr(Args(), flag) else f"without --{opt}"
+                raise SystemExit(f"--resume: {loaded} has no {what.split(' ', 1)[1]}; add it with --init {loaded} "
+                                 f"--init-stage stage3 --out <new folder>, or resume {off}")
             grow[flag] = True
         if warm and not getattr(args, flag) and getattr(dit_cfg, flag):
-            raise SystemExit(f"--init {args.init} has {what}: go on with --{flag.replace('_', '-')}")
+            raise SystemExit(f"{loaded} has {what}: go on with --{opt}")
     dit_cfg = replace(dit_cfg, **grow)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
@@ -263,8 +269,10 @@ def main(argv=None):
     if args.box_fresh and mode != "stage3":     # the ablation variants without a curriculum
         print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")
         args = replace(args, box_fresh=0)
+    # no action tokens in any mode: the DiT attends to every hidden state, and a FAST chunk in them would hand it the
+    # answer in training that inference (eval.generate) never has (the ablations' "stage1" and "nocot" modes had it)
     dataset = build_dataset(args.data, mode, tok, fast, dcfg, place_box=dit_cfg.place_box,
-                            memory_targets=dit_cfg.memory)     # a memory readout moves on as the count does
+                            memory_targets=dit_cfg.memory, actions=False)   # a memory readout moves on as the count does
     start = ck["step"] if args.resume else 0
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
     if not 0 <= args.vlm_layers <= model.cfg.n_layer:

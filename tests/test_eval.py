@@ -478,3 +478,67 @@ def test_subtask_after_first_reads_whether_the_cot_moves_on_to_the_second_target
     for k, name in ((1, "second"), (0, "first")):
         res = dg.subtask_after_first(Names(k), episodes=1, extra=(0, 4))
         assert all(v[name] == 1.0 and v["n"] == 1 for v in res.values()), res
+
+
+def test_subtask_at_start_plays_the_seeds_it_is_given():
+    """--grounding --seed N and the pipeline's seed offset reach the t = 0 measures: the instructions a policy is
+    reset with are those of the seeds from seed_start, and another start gives other episodes."""
+    import sim
+
+    class Record:
+        def __init__(self):
+            self.seen = []
+
+        def reset(self, instruction):
+            self.seen.append(instruction)
+
+        def query(self, obs):
+            return {"cot": ""}
+
+    start = ev.data.EVAL_SEED_START + 7
+    env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT)
+    expected = [env.reset(seed=start + i)[1]["instruction"] for i in range(3)]
+    env.close()
+    a, b = Record(), Record()
+    dg.subtask_at_start(a, "long", 3, seed_start=start)
+    dg.subtask_at_start(b, "long", 3)
+    assert a.seen == expected and a.seen != b.seen
+
+
+def test_a_policy_setting_the_command_does_not_read_stops_it():
+    """eval.py's commands that do not act with --ckpt's policy refuse its settings instead of ignoring them."""
+    import pytest
+    for argv, flag in ((["--bench-model", "--unstick", "0.01"], "--unstick"),
+                       (["--pipeline", "--quick", "--flow-steps", "4"], "--flow-steps"),
+                       (["--grounding", "--ckpt", "x.pt", "--mode", "latent"], "--mode"),
+                       (["--latency", "--exec-horizon", "2"], "--exec-horizon")):
+        with pytest.raises(SystemExit, match=flag):
+            ev.main(argv)
+    assert ev.policy_kwargs(ev.parse_config(ev.Args, ["--unstick", "0.01"]))["unstick"] == 0.01
+
+
+def test_a_shuffle_of_one_sample_is_refused():
+    """A batch of one cannot be shuffled across itself: it would report 'shuffled' losses equal to 'own' ones."""
+    import pytest
+    from stage1_explicit import derangement
+    with pytest.raises(ValueError, match="at least 2"):
+        derangement(1)
+    assert derangement(2).tolist() == [1, 0]
+
+
+def test_image_reliance_scores_a_model_without_cot_on_its_own_sequences(sim_dataset):
+    """A --cot none Stage I model never saw CoT text: it is measured on its no-CoT sequences, by L_act_dis alone."""
+    model, tok, fast, dcfg = _tiny_vlm(sim_dataset)
+    explicit = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=8)
+    nocot = ev.image_reliance((model, tok, fast, {**dcfg, "cot": "none", "img_next": False}), sim_dataset, n=8)
+    assert set(nocot) == {"L_act_dis"}
+    assert nocot["L_act_dis"]["own"] != explicit["L_act_dis"]["own"]     # another sequence before the action tokens
+
+
+def test_first_episodes_counts_the_successes_of_those_seeds_alone():
+    """The robustness table's clean cell plays the same seeds as its perturbed cells (eval.first_episodes)."""
+    start = ev.data.EVAL_SEED_START
+    r = {"rate": 0.7, "ci": ev.wilson(7, 10), "n": 10, "k": 7, "failed": [start + 1, start + 6, start + 9]}
+    cut = ev.first_episodes(r, 5, start)
+    assert (cut["k"], cut["n"], cut["failed"]) == (4, 5, [start + 1]) and cut["ci"] == ev.wilson(4, 5)
+    assert ev.first_episodes(r, 10, start) is r

@@ -327,14 +327,22 @@ def test_dit_reads_only_its_state_columns():
 
 
 def test_world_offsets_are_hand_to_target_and_target_to_place_in_tenths_of_a_metre():
-    """model.world_offsets: what a --world-head DiT reads, in the state's frame: target - hand, then place - target,
-    each axis back in metres (world_span per normalised unit) over WORLD_UNIT."""
-    span = (0.4, 0.34, 0.228)
-    ee = torch.tensor([[0.5, 0.5, 0.5]])
-    world = torch.tensor([[0.6, 0.5, 0.25, 0.6, 0.75, 0.25]])     # target +4 cm in x, 5.7 cm lower; place +8.5 cm in y
+    """model.world_offsets: what a --world-head DiT reads, from the labels it is trained on (data.world_points, in
+    [0, 1]) and the hand as the state gives it (data.normalize_state, in [-1, 1]): target - hand, then place -
+    target, each axis in metres over WORLD_UNIT. A hand right at its target reads zero."""
+    import numpy as np
+    import data
+    hand = np.array([0.05, -0.02, 0.12])
+    target, place = hand + [0.04, 0.0, -0.057], hand + [0.04, 0.085, -0.057]     # metres
+    world = torch.from_numpy(data.world_points(target, place).reshape(1, 6))
+    ee = torch.from_numpy(data.normalize_state(np.r_[hand, 0.0])[None, :3])
+    span = tuple(np.subtract(data.STATE_STATS["high"][:3], data.STATE_STATS["low"][:3]))
     out = world_offsets(world, ee, span)[0]
     expect = torch.tensor([0.04, 0.0, -0.057, 0.0, 0.085, 0.0]) / WORLD_UNIT
-    assert torch.allclose(out, expect, atol=1e-6), out
+    assert torch.allclose(out, expect, atol=1e-5), out
+    at = torch.from_numpy(data.world_points(hand, place).reshape(1, 6))
+    assert torch.allclose(world_offsets(at, ee, span)[0, :3], torch.zeros(3), atol=1e-6)
+    assert np.allclose(span, DiTConfig().world_span)                 # the DiT's default span is the workspace's
 
 
 def test_a_world_readout_added_to_a_trained_dit_changes_nothing_until_it_trains():

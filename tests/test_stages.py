@@ -120,6 +120,29 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     assert load_checkpoint(again, "stage3")["source_stage"] == "stage2"
 
 
+def test_stage3_from_a_stage1_model_never_shows_the_dit_the_action_tokens(sim_dataset, stage1_run, tmp_path,
+                                                                          monkeypatch):
+    """The ablation variants without a curriculum (--init-stage stage1) keep their explicit-CoT sequences in Stage
+    III, but never the " Action:" FAST chunk: the DiT attends to every hidden state, so those tokens would hand it the
+    answer in training, and eval.generate never has them. Each row ends with the img_next tokens, as at inference."""
+    from model import ACT, IMG_NEXT, PAD
+    seen = []
+    real = stage3_flow.dit_condition
+
+    def spy(model, batch):
+        seen.append(batch["types"].clone())
+        return real(model, batch)
+    monkeypatch.setattr(stage3_flow, "dit_condition", spy)
+    stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--init-stage", "stage1",
+                      "--out", str(tmp_path / "s3"), "--steps", "2", "--batch-size", "4", "--dit-d-model", "64",
+                      "--dit-layers", "2", "--log-every", "1"])
+    assert len(seen) == 2
+    for types in seen:
+        assert not (types == ACT).any()
+        last = [row[row != PAD][-1].item() for row in types]
+        assert last == [IMG_NEXT] * len(last)
+
+
 def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, stage2_run, tmp_path):
     init = os.path.join(stage2_run, "ckpt.pt")
     out = str(tmp_path / "top")
@@ -393,6 +416,9 @@ def test_stage3_memory_grows_on_a_trained_dit_and_the_policy_counts_its_own_rele
     with pytest.raises(SystemExit, match="release memory"):
         stage3_flow.main(base + ["--init", os.path.join(grown, "ckpt.pt"), "--init-stage", "stage3", "--out",
                                  str(tmp_path / "x"), "--steps", "2", "--no-memory"])
+    # a resume cannot grow it (its optimizer state has no room for the new parameters): it says how to, instead
+    with pytest.raises(SystemExit, match="has no release memory; add it with --init"):
+        stage3_flow.main(base + ["--out", str(tmp_path / "box"), "--steps", "4", "--resume"])
 
 
 def test_stage3_place_shift_moves_the_place_input_and_relabels_the_chunk(sim_dataset, stage2_run, tmp_path,
@@ -501,6 +527,9 @@ def test_resume_continues_from_the_checkpoint_step(sim_dataset, tmp_path):
     steps = [r["step"] for r in metrics(out)]
     assert steps == [2, 4, 6, 8]                        # continued at step 5, did not start over
     assert load_checkpoint(os.path.join(out, "ckpt.pt"), "stage1")["step"] == 8
+    # the sequences are the checkpoint's: a resume with other data flags would train on a format it never saw
+    with pytest.raises(SystemExit, match="trained with {'cot': 'explicit'}"):
+        stage1_explicit.main(base + ["--steps", "10", "--resume", "--cot", "none"])
 
 
 def test_missing_corrupt_and_wrong_stage_checkpoints_are_refused(sim_dataset, stage1_run, tmp_path):
