@@ -617,7 +617,8 @@ def pipeline(args):
                               ("without EMA (tau_v = 0)", f"{root}/runs/ablations/no_ema/stage1/ckpt.pt"))}
     reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
     explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
-    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval, "train", seed0)
+    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval,
+                          seed_start=seed0)
     timer.run("grounding: attention figure", lambda: attention_png(
         f"{res_dir}/bbox_attention.png", bbox_attention(explicit, range(seed0, seed0 + 6))))
     role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
@@ -865,17 +866,18 @@ class Args:
 
 # The policy's settings. Each command says which of them it reads; one set away from its default that the command
 # does not read stops it, instead of being ignored.
-POLICY_FLAGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble", "perturb")
+POLICY_ARGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble")
+POLICY_FLAGS = POLICY_ARGS + ("perturb",)     # perturb acts on the observations, not in the Policy
 
 
 def policy_kwargs(args):
-    """The Policy settings of the command line (all of POLICY_FLAGS but perturb, which acts on the observations)."""
-    return {k: getattr(args, k) for k in POLICY_FLAGS if k != "perturb"}
+    """The Policy settings of the command line."""
+    return {k: getattr(args, k) for k in POLICY_ARGS}
 
 
 def refuse_unread(args, command, reads=()):
-    flag = lambda k: "--" + k.replace("_", "-")
-    unread = [flag(k) for k in POLICY_FLAGS if k not in reads and getattr(args, k) != getattr(Args(), k)]
+    flag, default = (lambda k: "--" + k.replace("_", "-")), Args()
+    unread = [flag(k) for k in POLICY_FLAGS if k not in reads and getattr(args, k) != getattr(default, k)]
     if unread:
         raise SystemExit(f"{command} does not read {', '.join(unread)}" +
                          (f" (of the policy's settings it reads {', '.join(map(flag, reads))})" if reads else ""))
@@ -885,13 +887,12 @@ def main(argv=None):
     args = parse_config(Args, argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    acting = tuple(k for k in POLICY_FLAGS if k != "perturb")
     command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
                                 "place_gain", "placements", "takeover", "bench_model") if getattr(args, f)), None)
     if command is not None:
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
-                       "readout_loop": acting, "placements": acting}.get(command, ()))
+                       "readout_loop": POLICY_ARGS, "placements": POLICY_ARGS}.get(command, ()))
     if args.pipeline:
         if args.quick:
             args = replace(args, update_readme=False)

@@ -367,8 +367,7 @@ def build_dataset(path, mode, tok, fast, dcfg, place_box=False, memory_targets=F
     """The sequences of one stage/variant of a dataset file (see data.SequenceDataset); dcfg = data_config(...).
     actions: put " Action:" FAST [EOS] in (None: in every mode but "stage3")."""
     return data.SequenceDataset(data.load_dataset(path), tok, fast, mode=mode, img_next=dcfg["img_next"],
-                                actions=(mode != "stage3") if actions is None else actions, horizon=dcfg["horizon"],
-                                future=dcfg["future"],
+                                actions=actions, horizon=dcfg["horizon"], future=dcfg["future"],
                                 place_box=place_box, memory_prompt=dcfg.get("memory_prompt", False),
                                 memory_targets=memory_targets)
 
@@ -376,6 +375,11 @@ def build_dataset(path, mode, tok, fast, dcfg, place_box=False, memory_targets=F
 def data_parts(tok, fast):
     """What a checkpoint needs to turn observations into tokens and tokens into actions."""
     return {"tokenizers": {"text": tok.state_dict(), "fast": fast.state_dict()}, "state_stats": data.STATE_STATS}
+
+
+def cot_mode(dcfg):
+    """The sequence format of a model trained with data config dcfg, before any curriculum: explicit CoT or none."""
+    return "stage1" if dcfg.get("cot", "explicit") == "explicit" else "nocot"
 
 
 def data_config(args):
@@ -413,20 +417,20 @@ def image_reliance(ck, dataset, n=128, seed=0):
     else:
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         model, (tok, fast), dcfg = build_model(ck), load_tokenizers(ck), ck["data_config"]
-    explicit = dcfg.get("cot", "explicit") == "explicit"   # a --cot none model is measured on its own sequences
+    mode = cot_mode(dcfg)          # a --cot none model is measured on its own sequences
     was_training = model.training
     model.eval()
     if isinstance(dataset, data.GroundingQuestions):     # questions about fresh scenes: nothing to memorise
         b = dataset.batch(n)
     else:
         d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
-        ds = data.SequenceDataset(d, tok, fast, mode="stage1" if explicit else "nocot", img_next=dcfg["img_next"],
+        ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"],
                                   horizon=dcfg["horizon"], memory_prompt=dcfg.get("memory_prompt", False))
         b = ds.random_batch(n, seed)
     b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
     own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))
     model.train(was_training)
-    keys = ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if explicit else ("L_act_dis",)
+    keys = ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if mode == "stage1" else ("L_act_dis",)
     return {k: {"own": own[k].item(), "shuffled": shuf[k].item()} for k in keys if k in own}
 
 
@@ -446,7 +450,7 @@ def question_loss(model, questions, args, device, terms):
 def stage1_mode(args):
     if args.cot not in ("explicit", "none"):
         raise SystemExit(f"--cot {args.cot!r}: use 'explicit' or 'none'")
-    return "stage1" if args.cot == "explicit" else "nocot"
+    return cot_mode(data_config(args))
 
 
 def main(argv=None):

@@ -26,7 +26,7 @@ import data
 import sim
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
-from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
+from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, cot_mode, data_parts, make_optimizer,
                              parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps,
                              world_size)
 
@@ -144,9 +144,7 @@ QUICK = dict(steps=20, batch_size=8, dit_d_model=64, dit_layers=2, log_every=5)
 
 def stage3_mode(source_stage, dcfg):
     """The Stage III sequence for a model trained so far with data config dcfg (ablations keep their format)."""
-    if source_stage == "stage2":
-        return "stage3"
-    return "stage1" if dcfg["cot"] == "explicit" else "nocot"
+    return "stage3" if source_stage == "stage2" else cot_mode(dcfg)
 
 
 def dit_state_cols(name):
@@ -245,16 +243,16 @@ def main(argv=None):
         memory=args.memory)
     grow = {}                            # parts added to a trained DiT: a world readout, the release memory
     loaded = ckpt_path if args.resume else args.init
-    for flag, what in (("world_head", "a world readout"), ("memory", "the release memory")):
+    for flag, part in (("world_head", "world readout"), ("memory", "release memory")):
         opt = flag.replace("_", "-")
         if warm and getattr(args, flag) and not getattr(dit_cfg, flag):
             if args.resume:              # its optimizer state has no slots for the new parameters
                 off = f"--no-{opt}" if getattr(Args(), flag) else f"without --{opt}"
-                raise SystemExit(f"--resume: {loaded} has no {what.split(' ', 1)[1]}; add it with --init {loaded} "
+                raise SystemExit(f"--resume: {loaded} has no {part}; add it with --init {loaded} "
                                  f"--init-stage stage3 --out <new folder>, or resume {off}")
             grow[flag] = True
         if warm and not getattr(args, flag) and getattr(dit_cfg, flag):
-            raise SystemExit(f"{loaded} has {what}: go on with --{opt}")
+            raise SystemExit(f"{loaded} has a {part}: go on with --{opt}")
     dit_cfg = replace(dit_cfg, **grow)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
@@ -270,9 +268,10 @@ def main(argv=None):
         print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")
         args = replace(args, box_fresh=0)
     # no action tokens in any mode: the DiT attends to every hidden state, and a FAST chunk in them would hand it the
-    # answer in training that inference (eval.generate) never has (the ablations' "stage1" and "nocot" modes had it)
+    # answer in training that inference (eval.generate) never has (the ablations' "stage1" and "nocot" modes had it);
+    # memory_targets: a memory readout moves on as the count does
     dataset = build_dataset(args.data, mode, tok, fast, dcfg, place_box=dit_cfg.place_box,
-                            memory_targets=dit_cfg.memory, actions=False)   # a memory readout moves on as the count does
+                            memory_targets=dit_cfg.memory, actions=False)
     start = ck["step"] if args.resume else 0
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
     if not 0 <= args.vlm_layers <= model.cfg.n_layer:
