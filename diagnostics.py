@@ -179,6 +179,7 @@ def bbox_at_start(policy, suite="single", episodes=100, split="train", seed_star
     one's box; and ask it the same about the target ("target_asked": can the model find the target when the question
     names it alone, without the instruction's container?).
     Returns {"target": box_scores, "target_asked": box_scores, "distractor": box_scores}."""
+    data.check_eval_seeds(seed_start)
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
     target, asked, distractor = [], [], []
     for i in range(episodes):
@@ -260,6 +261,7 @@ def subtask_after_first(policy, episodes=100, extra=(0, 8), seed_start=data.EVAL
     explicit CoT (as subtask_at_start) and read its Subtask: it names the second target alone ('second'), the first
     alone ('first': the model does not see that it is placed), or anything else ('other'). Returns {extra: {'first',
     'second', 'other' as fractions, 'n'}}."""
+    data.check_eval_seeds(seed_start)
     env = sim.PickPlaceEnv(suite="long", holdout=sim.HOLDOUT, split=split)
     out = {}
     for k in extra:
@@ -498,6 +500,7 @@ def subtask_at_start(policy, suite="long", episodes=100, split="train", seed_sta
     read its Subtask: it names the first target alone ('first'), the second alone ('second', in `long`), or
     anything else ('other': a mix such as the first's colour with the second's shape, a distractor, nothing).
     Returns {'first', 'second', 'other'} as fractions and 'n'."""
+    data.check_eval_seeds(seed_start)
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
     counts = dict.fromkeys(("first", "second", "other"), 0)
     for i in range(episodes):

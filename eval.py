@@ -85,7 +85,8 @@ class Policy:
         self.exec_horizon, self.device = EXEC_HORIZON if exec_horizon is None else exec_horizon, device
         if not 1 <= self.exec_horizon <= self.dcfg["horizon"]:
             raise ValueError(f"exec_horizon {self.exec_horizon}: use 1 .. {self.dcfg['horizon']} (the chunk length)")
-        self.gen, self.noise_scale = torch.Generator(device="cpu").manual_seed(seed), noise_scale
+        self.seed, self.noise_scale = seed, noise_scale
+        self.gen = torch.Generator(device="cpu").manual_seed(seed)
         if flow_steps is not None and flow_steps < 1:
             raise ValueError(f"flow_steps {flow_steps}: use at least 1 (None: the checkpoint's own)")
         self.flow_steps = flow_steps
@@ -110,6 +111,11 @@ class Policy:
                         for k in range(data.MAX_MEMORY + 1)]
         self.prompt = self.prompts[0]
         self.memory, self.memory_now = data.ReleaseMemory(), 0
+
+    def reseed(self, episode):
+        """The DiT's noise for an episode from its seed alone (rollout calls it), so that a sampling policy
+        (noise_scale > 0, unstick) plays a seed the same whatever it played before."""
+        self.gen.manual_seed(int(np.random.SeedSequence([self.seed, episode]).generate_state(1)[0]))   # 32 bits
 
     def remember(self, obs, action=None):
         """Count this step into the release memory: its observation before the query (action None), then the action
@@ -256,17 +262,19 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the
     failures happen. With two targets (`long`) also 'placed' (the first one lay released in the container at some
     step) and 'reached 2nd' and 'lifted 2nd' (the same marks for the second target), in LONG_MARKS order, and then
-    the causes of failure (LONG_CAUSES), each true if it happened at some step: '2nd first' (the second target
-    rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on the first: its centre
-    STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area where objects are laid
-    out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled away), and of those 'off
-    table, once held' (that target had been in the fingers before: dropped or flung, not pushed); 'idle hand' is
-    marked at the end of a failed episode whose hand stayed within IDLE_RANGE in every axis over its last IDLE_STEPS
-    steps (standing still, or going round the same few positions: a deterministic policy that sees the same
-    observation again repeats itself). A policy with
-    `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in obs["boxes"] (oracle_boxes)."""
+    the causes of failure (LONG_CAUSES), each true if the episode failed and it happened at some step: '2nd first'
+    (the second target rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on
+    the first: its centre STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area
+    where objects are laid out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled
+    away), and of those 'off table, once held' (that target had been between both fingers before: dropped or flung,
+    not pushed); 'idle hand' (the hand stayed within IDLE_RANGE in every axis over the last IDLE_STEPS steps:
+    standing still, or going round the same few positions; a deterministic policy that sees the same observation
+    again repeats itself). A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in
+    obs["boxes"] (oracle_boxes); one with `reseed` (Policy) is reseeded from the episode's seed."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
+    if hasattr(policy, "reseed"):       # a sampling Policy: this episode's noise from its seed
+        policy.reseed(seed)
     targets = env.task.targets
     rest_z = [env.body_pos(n)[2] for n in targets]
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
@@ -299,8 +307,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             causes["off table"] |= off
             causes["off table, once held"] |= off and held[i]
         if len(targets) > 1:
-            grip = [env.held(n) for n in targets]          # in the fingers now
-            held = [h or g for h, g in zip(held, grip)]
+            grip = [env.held(n) for n in targets]          # touched by a finger now
+            held = [h or env.grasped(n) for h, n in zip(held, targets)]    # between both fingers, now or before
             placed = placed or (env.in_container(targets[0]) and not grip[0])
             causes["2nd first"] |= lifted[1] and not lifted[0]     # lifted marks never reset
             d = env.body_pos(targets[1]) - env.body_pos(targets[0])
@@ -310,11 +318,12 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     marks = {"reached": reached[0], "closed on it": bool(closed_on), "lifted": lifted[0]}
     if len(targets) > 1:
         marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}
-    marks["success"] = bool(info["success"])
+    marks["success"] = ok = bool(info["success"])
     if len(targets) > 1:
         last = np.array(hand)
-        causes["idle hand"] = not info["success"] and len(last) == IDLE_STEPS and \
-            bool(np.all(last.max(0) - last.min(0) < IDLE_RANGE))
+        causes = {c: v and not ok for c, v in causes.items()}       # causes of failure: marked in failures only
+        still = len(last) == IDLE_STEPS and bool(np.all(last.max(0) - last.min(0) < IDLE_RANGE))
+        causes["idle hand"] = not ok and still
         marks |= causes
     return info["success"], t + 1, frames, info["task"], marks
 
@@ -323,8 +332,7 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
                  holdout=HOLDOUT, log_every=0, max_steps=None):
     """Success over `episodes` evaluation seeds; {'rate', 'ci', 'n', 'k', 'families': {family: (k, n)},
     'funnel': {mark: episodes} (the marks of rollout(), counted), 'failed': the seeds of the failed episodes}."""
-    seed_start = data.EVAL_SEED_START if seed_start is None else seed_start
-    assert seed_start >= data.EVAL_SEED_START, "evaluation seeds must not overlap the training seeds"
+    seed_start = data.check_eval_seeds(data.EVAL_SEED_START if seed_start is None else seed_start)
     env = sim.PickPlaceEnv(suite=suite, holdout=holdout, split=split, max_steps=max_steps)
     wins, fams, funnel, failed, t0 = 0, {}, {}, [], time.time()
     for i in range(episodes):
@@ -348,7 +356,7 @@ def placements(policy, episodes=100, seed_start=None, split="train"):
     """`long`: how the policy lets its targets go (diagnostics.ReleaseWatch: slot error, drop height, hand speed), on
     `episodes` evaluation seeds; policy "expert": the scripted expert. {'k': successes, 'n', 'releases':
     release_scores per target index}."""
-    seed_start = data.EVAL_SEED_START if seed_start is None else seed_start
+    seed_start = data.check_eval_seeds(data.EVAL_SEED_START if seed_start is None else seed_start)
     env = sim.PickPlaceEnv(suite="long", holdout=HOLDOUT, split=split)
     watch = ReleaseWatch(ExpertPolicy(env) if policy == "expert" else policy, env)
     wins = sum(rollout(watch, env, seed_start + i)[0] for i in range(episodes))
@@ -361,10 +369,10 @@ def readout_in_loop(ckpt, driver="policy", suite="long", episodes=50, seed_start
     per phase (diagnostics.ReadoutWatch): driver "policy" lets the policy act on its own readouts (closed loop),
     "expert" lets the scripted expert act and only reads. policy_kw: Policy's settings (exec_horizon, noise_scale,
     ...). Returns {"scores": readout_scores, "k": successes, "n"}."""
+    start = data.check_eval_seeds(data.EVAL_SEED_START if seed_start is None else seed_start)
     reader, env = Policy(ckpt, **policy_kw), sim.PickPlaceEnv(suite=suite, holdout=HOLDOUT, split=split)
     watch = ReadoutWatch(reader if driver == "policy" else ExpertPolicy(env), reader, env,
                          every=reader.exec_horizon)
-    start = data.EVAL_SEED_START if seed_start is None else seed_start
     k = sum(rollout(watch, env, start + i)[0] for i in range(episodes))
     watch.close()
     env.close()
@@ -682,10 +690,11 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
                 "second.", "",
                 md_table(["suite", "placed the first", "reached the 2nd", "lifted the 2nd", "success"],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[3:])) for k in two]),
-                "", "Why they fail, episodes in which each happened at some step (`eval.rollout`): the second target "
-                "lifted before the first; the second lying on the first, released; a target pushed or rolled more "
-                "than 5 cm out of the area where objects are laid out; of those, one that had been in the fingers "
-                "before (dropped or flung, not pushed); the hand idle (within 2 cm) over the last 40 steps.", "",
+                "", "Why they fail, failed episodes in which each happened at some step (`eval.rollout`): the second "
+                "target lifted before the first; the second lying on the first, released; a target pushed or rolled "
+                "more than 5 cm out of the area where objects are laid out; of those, one that had been between both "
+                "fingers before (dropped or flung, not pushed); the hand idle (within 2 cm) over the last 40 steps.",
+                "",
                 md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st", "a target off the table",
                           "off the table, once held", "idle hand at the end"],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_CAUSES)) for k in two]),
@@ -997,8 +1006,6 @@ def main(argv=None):
         captions = rollout_strip(policy, args.failures, seeds, [args.suite] * len(seeds), every=4, max_frames=40,
                                  split=args.split, perturb=perturb[args.perturb])
         print(f"wrote {args.failures}, every 4th frame of the first {len(seeds)} failed episodes, top to bottom:")
-        if args.noise_scale or args.unstick:
-            print("  (replayed with fresh noise, so an episode may have gone otherwise than in the evaluation)")
         print("\n".join(f"  {c}" for c in captions))
     return r
 

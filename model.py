@@ -580,6 +580,7 @@ def grounding_loss(model, boxes):
 
 
 COT_PARTS = ("subtask", "bbox", "reasoning")   # role ids 1, 2, 3 in a batch (data.SequenceDataset)
+N_THINK = len(COT_PARTS)   # thinking latents: one per CoT part, so Stage II's curriculum has as many sub-stages
 
 
 def vlm_losses(model, batch, use_cache=True):
@@ -903,7 +904,7 @@ class Generator:
 
 
 @torch.inference_mode()
-def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=True, dit=None,
+def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_next=True, dit=None,
              max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
              boxes=None, world=None, memory=None):
     """One policy query for a single observation (B = 1).
@@ -920,6 +921,8 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=3, img_next=Tru
     """
     if mode not in ("explicit", "latent", "nocot"):
         raise ValueError(f"unknown mode {mode!r}: use 'explicit', 'latent' or 'nocot'")
+    if mode == "latent" and n_think < 1:
+        raise ValueError(f"n_think {n_think}: latent mode thinks at least once (mode 'nocot' thinks not at all)")
     nxt_ids = [tok.img_next_id] * model.cfg.n_img_next if img_next else []
     nxt_types = [IMG_NEXT] * len(nxt_ids)
     if dit is None:                     # FAST decoding: " Action:" comes next, in the same pass
@@ -977,8 +980,9 @@ def save_checkpoint(path, stage, **parts):
     os.replace(tmp, path)   # never leave a half-written checkpoint behind
 
 
-def load_checkpoint(path, expect_stage=None, hint=""):
-    """Load a checkpoint and refuse a missing, corrupt or wrong-stage file with a message that says what to do."""
+def load_checkpoint(path, expect_stage=None, hint="", partial=False):
+    """Load a checkpoint and refuse a missing, corrupt or wrong-stage file with a message that says what to do;
+    also a Stage II one saved before its last sub-stage (a curriculum cut short), unless `partial` (its resume)."""
     scripts = dict(zip(STAGES, ("stage1_explicit.py", "stage2_curriculum.py", "stage3_flow.py")))
     hint = hint or (f"run python {scripts[expect_stage]}" if expect_stage else "retrain the stage that wrote it")
     if not os.path.exists(path):
@@ -992,6 +996,9 @@ def load_checkpoint(path, expect_stage=None, hint=""):
         raise ValueError(f"checkpoint {path} is not a LaRA checkpoint: {hint}")
     if expect_stage is not None and ck["stage"] != expect_stage:
         raise ValueError(f"checkpoint {path} is from {ck['stage']}, expected {expect_stage}: {hint}")
+    if ck["stage"] == "stage2" and ck.get("substage", N_THINK) < N_THINK and not partial:
+        raise ValueError(f"checkpoint {path} stopped after sub-stage {ck['substage']} of {N_THINK} of the curriculum: "
+                         f"finish it with python stage2_curriculum.py --resume --out {os.path.dirname(path) or '.'}")
     return ck
 
 

@@ -324,6 +324,7 @@ class PickPlaceEnv(gym.Env):
         self.data.qpos[:5] = [*start, FINGER_OPEN, FINGER_OPEN]
         self.data.ctrl[:] = [start[0], 0, start[1], 0, start[2], 0, FINGER_OPEN]
         self.setpoint, self.finger_target, self.t = start, FINGER_OPEN, 0
+        self.arrived, self.arrived_last, self.was_placed = {}, {}, set()   # when targets came in (_note_placements)
         mujoco.mj_forward(self.model, self.data)
         return self._info(False)
 
@@ -349,6 +350,7 @@ class PickPlaceEnv(gym.Env):
             self.data.ctrl[0:6:2] = old + (self.setpoint - old) * k / N_SUBSTEPS
             mujoco.mj_step(self.model, self.data)
         self.t += 1
+        self._note_placements()
         success = self._success()
         return self._obs(), float(success), success, (not success) and self.t >= self.max_steps, self._info(success)
 
@@ -368,17 +370,43 @@ class PickPlaceEnv(gym.Env):
     def close(self):
         self.renderer.close()
 
-    # --- success: every target inside the target container's footprint, low, at rest, touched by no finger
+    # --- success: every target inside the target container's footprint, low, at rest, touched by no finger, and
+    # (`long`) put there in the order the instruction names them
     def in_container(self, name):
         kind, p, c = self.task.kind(self.task.container), self.body_pos(name), self.body_pos(self.task.container)
         d = np.abs(p[:2] - c[:2])
         inside = d.max() < INNER[kind] if kind == "basket" else np.hypot(*d) < INNER[kind]
         return bool(inside and p[2] < c[2] + BASE_TOP[kind] + HALF + 0.01)    # resting on the base, not stacked
 
-    def held(self, name):
+    def _fingers_on(self, name):
         g = self._body(name).geomadr[0]
-        return any({c.geom1, c.geom2} & self.finger_geoms and g in (c.geom1, c.geom2)
-                   for c in self.data.contact[:self.data.ncon])
+        return {(c.geom2 if c.geom1 == g else c.geom1) for c in self.data.contact[:self.data.ncon]
+                if g in (c.geom1, c.geom2)} & self.finger_geoms
+
+    def held(self, name):
+        """Touched by a finger (either; open or closed)."""
+        return bool(self._fingers_on(name))
+
+    def grasped(self, name):
+        """Between both fingers: in the hand's grip, not merely pushed by one of them."""
+        return self._fingers_on(name) == self.finger_geoms
+
+    def _note_placements(self):
+        """Record, per target, the first step it lay released in the container (`arrived`) and the last step it
+        came to (`arrived_last`): `long`'s success asks that they came in the named order."""
+        for name in self.task.targets:
+            now = self.in_container(name) and not self.held(name)
+            if now and name not in self.was_placed:
+                self.arrived.setdefault(name, self.t)
+                self.arrived_last[name] = self.t
+            self.was_placed = (self.was_placed | {name}) if now else (self.was_placed - {name})
+
+    def in_order(self):
+        """Each target (after the first) last came to the container after the one named before it first lay there:
+        the instruction's "X, then Y" kept. A second object taken out again and put back after the first counts."""
+        t = self.task.targets
+        return all(a in self.arrived and b in self.arrived_last and self.arrived[a] <= self.arrived_last[b]
+                   for a, b in zip(t, t[1:]))
 
     def _success(self):
         for name in self.task.targets:
@@ -386,7 +414,7 @@ class PickPlaceEnv(gym.Env):
             moving = np.linalg.norm(self.data.qvel[dof:dof + 3]) > 0.1
             if not self.in_container(name) or self.held(name) or moving:
                 return False
-        return True
+        return self.in_order()
 
 
 # ---------------------------------------------------------------- the scripted expert

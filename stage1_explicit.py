@@ -182,6 +182,9 @@ def setup(args):
     if args.batch_size % world:
         raise SystemExit(f"--batch-size {args.batch_size} is the global batch, split over {world} processes: "
                          f"use a multiple of {world}")
+    if getattr(args, "qa_batch", 0) % world:      # the grounding questions' batch is global too
+        raise SystemExit(f"--qa-batch {args.qa_batch} is the global batch, split over {world} processes: "
+                         f"use 0 or a multiple of {world}")
     random.seed(args.seed)
     np.random.seed(args.seed)
     # torch's seed differs per rank (different flow-matching noise in Stage III); the initial weights still agree,

@@ -8,7 +8,9 @@ the position before it (Coconut), so a sequence with k latents takes k + 1 passe
     L = w_cot * L_cot + 0.2 * L_vis + L_act_dis      (paper, appendix table "Hyperparameter settings")
 
 where L_cot covers only the CoT parts still written as text and w_cot is annealed linearly from 1 to 0 over the
-stage, so the model ends on 0.2 L_vis + L_act_dis. The optimizer is reset at each sub-stage (as Coconut does);
+stage, so the model ends on 0.2 L_vis + L_act_dis (plus the grounding terms it keeps from Stage I, L_ground and the
+questions' loss). In sub-stage 3 no text is left for w_cot to weigh: the Reasoning text goes at weight 1/3 when its
+latent replaces it. The optimizer is reset at each sub-stage (as Coconut does);
 `mix_prob` mixes in batches of earlier sub-stages.
 
     python stage2_curriculum.py               # loads runs/stage1/ckpt.pt, writes runs/stage2/ckpt.pt
@@ -20,7 +22,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 import data
-from model import build_model, load_checkpoint, load_tokenizers, vlm_losses
+from model import N_THINK, build_model, load_checkpoint, load_tokenizers, vlm_losses
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
                              parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps)
 
@@ -54,7 +56,7 @@ class Args(TrainArgs):
 
 
 QUICK = dict(steps_per_substage=8, batch_size=8, log_every=4, qa_batch=4)
-N_SUB = 3  # one thinking latent per CoT component: Subtask, BBox, Reasoning
+N_SUB = N_THINK  # one thinking latent per CoT component: Subtask, BBox, Reasoning
 
 
 def cot_weight(global_step, total, anneal):
@@ -66,7 +68,8 @@ def main(argv=None):
     device = setup(args)
     ckpt_path = os.path.join(args.out, "ckpt.pt")
     if args.resume:
-        ck = load_checkpoint(ckpt_path, "stage2", hint="run python stage2_curriculum.py without --resume")
+        ck = load_checkpoint(ckpt_path, "stage2", hint="run python stage2_curriculum.py without --resume",
+                             partial=True)
         done = ck["substage"]
     else:
         ck = load_checkpoint(args.init, "stage1")

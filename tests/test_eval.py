@@ -233,12 +233,12 @@ class _SecondFirst(_ExpertPolicy):
 
 
 class _FlingsFirst(_ExpertPolicy):
-    """The expert, until its first target has been in the fingers for a step; then that target is thrown off the
-    table."""
+    """The expert, until its first target has been between both fingers for a step; then that target is thrown off
+    the table."""
     def act(self, obs):
         import sim
         first = self.env.task.targets[0]
-        if self.env.held(first):
+        if self.env.grasped(first):
             self.env.place(first, np.array([sim.TABLE_XY[0] + 0.1, 0, 0.03]))
         return self.expert.act(obs)
 
@@ -276,7 +276,8 @@ def test_long_failure_causes_are_told_apart():
     import sim
     env = sim.PickPlaceEnv("long")
     seed = ev.data.EVAL_SEED_START
-    _, _, _, _, marks = ev.rollout(_SecondFirst(env), env, seed)
+    ok, _, _, _, marks = ev.rollout(_SecondFirst(env), env, seed)
+    assert not ok, "both in the container, but not in the order the instruction names them"
     assert marks["2nd first"] and marks["lifted 2nd"] and not marks["stacked"] and not marks["off table"], marks
     low, high = 0.032, 0.09          # heights of a target's centre above the container: on its base, above another
     on_top = {0: lambda c: c + [0, 0, low], 1: lambda c: c + [0, 0, high]}
@@ -296,6 +297,33 @@ def test_long_failure_causes_are_told_apart():
     assert not marks["success"] and not marks["idle hand"], marks              # a hand that keeps moving
     env.close()
 
+
+
+class _LiftsSecondOnce(_ExpertPolicy):
+    """The expert, but at its first step the second target is lifted 4 cm (teleported up, then back where it lay
+    at the next step): '2nd first' happens in an episode that then succeeds."""
+    def act(self, obs):
+        import sim
+        env, second = self.env, self.env.task.targets[1]
+        self.t = getattr(self, "t", -1) + 1
+        if self.t < 2:
+            x, y, yaw = env.task.layout[second]
+            env.place(second, np.array([x, y, sim.TABLE_Z + sim.HALF + 0.04 * (self.t == 0)]), yaw)
+        return self.expert.act(obs)
+
+    def reset(self, instruction):
+        super().reset(instruction)
+        self.t = -1
+
+
+def test_long_failure_causes_are_marked_in_failures_only():
+    """The causes say why an episode failed: a success in which one of them happened at some step marks none."""
+    import sim
+    env = sim.PickPlaceEnv("long")
+    ok, _, _, _, marks = ev.rollout(_LiftsSecondOnce(env), env, ev.data.EVAL_SEED_START)
+    env.close()
+    assert ok and marks["lifted 2nd"], marks
+    assert not any(marks[c] for c in ev.LONG_CAUSES), marks
 
 
 class _NamesTarget:
@@ -533,6 +561,22 @@ def test_image_reliance_scores_a_model_without_cot_on_its_own_sequences(sim_data
     nocot = ev.image_reliance((model, tok, fast, {**dcfg, "cot": "none", "img_next": False}), sim_dataset, n=8)
     assert set(nocot) == {"L_act_dis"}
     assert nocot["L_act_dis"]["own"] != explicit["L_act_dis"]["own"]     # another sequence before the action tokens
+
+
+def test_every_closed_loop_measure_refuses_training_seeds():
+    """Evaluation plays layouts the demonstrations never saw: each closed-loop or CoT measure that takes a seed_start
+    refuses one below data.EVAL_SEED_START (before, only success_rate did). The readout diagnostics
+    (readout_at_start, readout_after_first) may play the demonstrations' layouts on purpose, to compare."""
+    import pytest
+    start = ev.data.EVAL_SEED_START - 1
+    for measure in (lambda: ev.success_rate(_CloseAtOnce(), "single", 1, seed_start=start),
+                    lambda: ev.placements("expert", 1, seed_start=start),
+                    lambda: ev.readout_in_loop(None, episodes=1, seed_start=start),
+                    lambda: dg.bbox_at_start(None, "single", 1, seed_start=start),
+                    lambda: dg.subtask_at_start(None, "long", 1, seed_start=start),
+                    lambda: dg.subtask_after_first(None, 1, seed_start=start)):
+        with pytest.raises(ValueError, match="evaluation seeds start at"):
+            measure()
 
 
 def test_first_episodes_counts_the_successes_of_those_seeds_alone():

@@ -388,3 +388,10 @@ def test_the_release_memory_added_to_a_trained_dit_changes_nothing_until_it_trai
         assert torch.equal(new.boxes(cond, pad, none), new.boxes(cond, pad, one))
         new.boxes.memory.weight.normal_()
         assert not torch.allclose(new.boxes(cond, pad, none), new.boxes(cond, pad, one))
+
+
+def test_latent_generation_thinks_at_least_once():
+    """n_think 0 in latent mode used to feed one thinking latent anyway; it is refused (nocot thinks not at all)."""
+    from model import generate
+    with pytest.raises(ValueError, match="n_think 0"):
+        generate(tiny_model(), None, None, None, [1], "latent", n_think=0)

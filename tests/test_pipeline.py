@@ -66,6 +66,30 @@ def test_zero_noise_makes_the_dit_policy_deterministic(quick_root):
     assert not np.allclose(chunks[1.0, 0], chunks[1.0, 1]), "unit noise: two seeds sample two chunks"
 
 
+def test_a_sampling_policy_plays_a_seed_the_same_whatever_it_played_before(quick_root):
+    """rollout reseeds the Policy's noise from the episode's seed: with noise_scale 1, seed S + 1 after an episode of
+    seed S gives the episode that a fresh policy gives it (the pipeline plays many suites on one Policy)."""
+    import sim
+    env = sim.PickPlaceEnv("single", max_steps=8)
+    ck, seed = os.path.join(quick_root, "runs", "stage3", "ckpt.pt"), ev.data.EVAL_SEED_START
+
+    def actions(policy, s):
+        record = []
+        act = policy.act
+        policy.act = lambda obs: record.append(act(obs)) or record[-1]
+        ev.rollout(policy, env, s)
+        del policy.act
+        return np.array(record)
+
+    used = ev.Policy(ck, noise_scale=1.0)
+    actions(used, seed)
+    after, fresh = actions(used, seed + 1), actions(ev.Policy(ck, noise_scale=1.0), seed + 1)
+    other = actions(ev.Policy(ck, seed=1, noise_scale=1.0), seed + 1)       # another noise seed, the same episode
+    env.close()
+    assert np.array_equal(after, fresh)
+    assert not np.array_equal(fresh, other), "the noise must matter here, or the first check proves nothing"
+
+
 def test_policy_takes_the_euler_steps_it_is_given(quick_root):
     import sim
     env = sim.PickPlaceEnv("single")

@@ -236,6 +236,36 @@ def test_object_stacked_on_another_is_not_success(long_env):
     assert not long_env.step([0, 0, 0, -1])[4]["success"]
 
 
+def test_long_success_needs_the_named_order(long_env):
+    """`long` says "X into C, then Y": both objects resting in the container is a success only if Y came after X."""
+    for first_named_first in (False, True):
+        _, info = long_env.reset(seed=0)
+        task = info["task"]
+        c = long_env.body_pos(task.container)
+        z = c[2] + sim.BASE_TOP[task.kind(task.container)] + sim.HALF + 0.002
+        spots = dict(zip(task.targets, ([0, -sim.SLOT_FIRST], [0, sim.SLOT_FIRST])))
+        wins = []
+        for name in (task.targets if first_named_first else task.targets[::-1]):
+            long_env.place(name, [c[0] + spots[name][0], c[1] + spots[name][1], z])
+            for _ in range(15):
+                _, _, terminated, _, info = long_env.step([0, 0, 0, -1])
+                wins.append(info["success"])
+                if terminated:
+                    break
+        assert all(long_env.in_container(n) for n in task.targets)
+        assert any(wins) == first_named_first, (first_named_first, long_env.arrived)
+
+
+def test_grasped_means_between_both_fingers_and_held_any_touch(env):
+    infos, _ = run_expert(env, seed=1, until="open")     # lowered into the container, fingers still closed on it
+    target = infos[-1]["task"].targets[0]
+    assert env.held(target) and env.grasped(target)
+    left, right = (env.data.geom_xpos[env.model.geom(f).id].copy() for f in ("finger_l", "finger_r"))
+    out = (left - right) / np.linalg.norm(left - right)
+    env.place(target, left + out * sim.HALF)              # against the outside of the left finger alone
+    assert env.held(target) and not env.grasped(target)
+
+
 def test_truncation_at_the_step_limit():
     env = sim.PickPlaceEnv(max_steps=5)
     env.reset(seed=0)

@@ -543,6 +543,34 @@ def test_missing_corrupt_and_wrong_stage_checkpoints_are_refused(sim_dataset, st
         stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--quick"])
 
 
+def test_a_curriculum_cut_short_is_refused_until_it_is_resumed(sim_dataset, stage2_run, tmp_path):
+    """A Stage II checkpoint saved after sub-stage 1 or 2 (an interrupted run) has learnt fewer latents than a
+    policy thinks with: Stage III and the policy refuse it, and stage2_curriculum.py --resume finishes it."""
+    import eval as ev
+    from model import save_checkpoint
+    ck = load_checkpoint(os.path.join(stage2_run, "ckpt.pt"), "stage2")
+    assert ck["substage"] == 3
+    out = str(tmp_path / "cut")
+    save_checkpoint(os.path.join(out, "ckpt.pt"), "stage2", **{k: v for k, v in ck.items()
+                                                               if k not in ("stage", "format")} | {"substage": 1})
+    with pytest.raises(ValueError, match="sub-stage 1 of 3"):
+        stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(out, "ckpt.pt"), "--quick"])
+    with pytest.raises(ValueError, match="--resume"):
+        ev.Policy(os.path.join(out, "ckpt.pt"))
+    stage2_curriculum.main(["--data", sim_dataset, "--out", out, "--resume", "--steps-per-substage", "2",
+                            "--batch-size", "4", "--qa-batch", "0", "--log-every", "2"])
+    assert load_checkpoint(os.path.join(out, "ckpt.pt"), "stage2")["substage"] == 3
+
+
+def test_a_question_batch_that_does_not_split_over_the_processes_is_refused(sim_dataset, tmp_path, monkeypatch):
+    """--qa-batch is global, like --batch-size: under torchrun each process takes its share, so a share of 0 (it
+    used to fail deep in the collate) or a remainder stops the run at its start."""
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(SystemExit, match="--qa-batch 3 is the global batch"):
+        stage1_explicit.main(["--data", sim_dataset, "--out", str(tmp_path / "s1"), "--batch-size", "4",
+                              "--qa-batch", "3", "--steps", "1"])
+
+
 @pytest.mark.parametrize("script", [stage1_explicit, stage2_curriculum, stage3_flow])
 def test_help_explains_every_flag(script, capsys):
     """--help prints the docstring of every config field (a % in a docstring once made argparse crash on it)."""
