@@ -170,7 +170,9 @@ def parse_config(cls, argv=None, quick=None):
             p.add_argument(flag, type=typ, default=None, help=f"{docs.get(f.name, '')} (default: {f.default})")
     given = {k: v for k, v in vars(p.parse_args(argv)).items() if v is not None}
     base = cls(**(quick or {})) if given.get("quick") else cls()
-    return cls(**{**asdict(base), **given})
+    args = cls(**{**asdict(base), **given})
+    args.given = frozenset(given)          # the flags on the command line (a warm Stage III refuses DiT ones)
+    return args
 
 
 # ----------------------------------------------------------------------------------------------------------------

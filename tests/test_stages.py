@@ -118,6 +118,10 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     again = str(tmp_path / "again" / "ckpt.pt")
     assert sample_error(again, sim_dataset) == pytest.approx(trained, abs=1e-6)
     assert load_checkpoint(again, "stage3")["source_stage"] == "stage2"
+    # the trained DiT keeps its shape and sampler: a DiT flag that differs from it is refused, not ignored
+    with pytest.raises(SystemExit, match=r"drop --dit-layers 3 \(it has 2\), --flow-steps 2 \(it has 4\)"):
+        stage3_flow.main(args + ["--steps", "1", "--init", os.path.join(out, "ckpt.pt"), "--init-stage", "stage3",
+                                 "--out", str(tmp_path / "clash"), "--dit-layers", "3", "--flow-steps", "2"])
 
 
 def test_stage3_from_a_stage1_model_never_shows_the_dit_the_action_tokens(sim_dataset, stage1_run, tmp_path,
