@@ -887,17 +887,23 @@ def collate(samples, pad_id=0):
 NO_WORLD = np.zeros((2, 3), np.float32)   # the world label of a sample without one (a grounding question)
 
 
-def random_shift(image, k, generator=None):
+def random_shift(image, k, generator=None, boxes=None):
     """uint8 (B, H, W, 3) -> each image moved by its own random (dy, dx) in [-k, k] pixels, the border repeated (the
     random-shift augmentation of DrQ; Diffusion Policy and RT-1 crop alike). The action labels stay right: they are
-    motions of the hand, and a shift keeps where the hand is relative to every object in the picture."""
+    motions of the hand, and a shift keeps where the hand is relative to every object in the picture. Image boxes
+    (B, ..., 4) normalised [x1 y1 x2 y2], if given, move with their image: returns (image, boxes) then."""
     if k == 0:
-        return image
+        return image if boxes is None else (image, boxes)
     B, H, W, _ = image.shape
     x = torch.nn.functional.pad(image.permute(0, 3, 1, 2).float(), (k, k, k, k), mode="replicate")  # (B, 3, H+2k, W+2k)
     off = torch.randint(0, 2 * k + 1, (B, 2), generator=generator)
     out = torch.stack([x[b, :, i:i + H, j:j + W] for b, (i, j) in enumerate(off.tolist())])       # (B, 3, H, W)
-    return out.permute(0, 2, 3, 1).to(torch.uint8)
+    out = out.permute(0, 2, 3, 1).to(torch.uint8)
+    if boxes is None:
+        return out
+    move = (k - off.to(boxes.device, boxes.dtype)) / torch.tensor([H, W], device=boxes.device, dtype=boxes.dtype)
+    move = move[:, [1, 0, 1, 0]].view(B, *[1] * (boxes.dim() - 2), 4)             # (dx, dy, dx, dy) per image
+    return out, (boxes + move).clamp(0, 1)
 
 
 # ----------------------------------------------------------------------------------------------------------------

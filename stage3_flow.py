@@ -79,7 +79,7 @@ class Args(TrainArgs):
     shift: int = 0
     """random-shift augmentation: move each current image by up to this many pixels, the border repeated (DrQ; not in
     the paper). 3: single 123-141 of 200 in four runs (mean 129.5), against 108-130 in four without it (mean 118);
-    long no better (README, seventh round)"""
+    long no better (README, seventh round, before the box labels moved with the image)"""
     oracle_boxes: bool = False
     """a diagnostic, not a policy: the DiT also reads the true boxes of the current target and the container (8 more
     state numbers; eval.rollout hands them over from the sim). It measures what perfect perception would give the
@@ -320,7 +320,8 @@ def main(argv=None):
         extra = [] if fresh is None else \
             fresh.task_samples(max(1, args.box_fresh // world_size()), tail, args.box_placed)
         batch = to_device(data.collate(samples + extra, tok.pad_id), device)
-        batch["image"] = data.random_shift(batch["image"], args.shift)    # k = 0: the images as they are
+        # k = 0: the images as they are; the box labels move with their image
+        batch["image"], batch["boxes"] = data.random_shift(batch["image"], args.shift, boxes=batch["boxes"])
         cond, pad = dit_condition(model, batch)
         terms, boxes, world, teach = {}, None, None, None
         for name, head, key in (("box", dit.boxes, "boxes"), ("world", dit.world, "world")):

@@ -605,6 +605,21 @@ def test_random_shift_moves_each_image_by_at_most_k_pixels_and_keeps_its_content
     assert len(set(offsets)) > 1 and any(o != (3, 3) for o in offsets)
 
 
+def test_random_shift_moves_the_box_labels_with_their_image():
+    """A box that framed a white square before the shift frames it after (stage3_flow.py --shift: L_box's labels)."""
+    g = torch.Generator().manual_seed(1)
+    image = torch.zeros(6, 64, 64, 3, dtype=torch.uint8)
+    image[:, 20:28, 30:38] = 255
+    boxes = torch.tensor([30, 20, 38, 28], dtype=torch.float32).div(64).expand(6, 2, 4).clone()
+    out, moved = data.random_shift(image, 3, generator=g, boxes=boxes)
+    for b in range(6):
+        rows, cols = np.nonzero(out[b, :, :, 0].numpy() == 255)
+        seen = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1]) / 64
+        assert np.allclose(moved[b, 0].numpy(), seen) and np.allclose(moved[b, 1].numpy(), seen), (b, seen)
+    assert not torch.equal(moved, boxes)
+    assert data.random_shift(image, 0, boxes=boxes)[1] is boxes
+
+
 def test_place_boxes_of_a_dataset_say_where_each_target_is_released(single, long):
     """data.place_bboxes: per step, where the current target goes. At the release it lies there (its box within
     1-2 px); in `long` the two targets' places differ, and the container's own box is farther off."""
