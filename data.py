@@ -154,13 +154,24 @@ def expert_episodes(suite, split, noise, seed_start, workers, block=25):
         env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
         yield from annotated_episodes(env, itertools.count(seed_start), noise)
         return
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        starts, pending = itertools.count(seed_start, block), collections.deque()
+    pool = multiprocessing.get_context("spawn").Pool(workers)
+    starts, pending = itertools.count(seed_start, block), collections.deque()
+    try:
         while True:
             while len(pending) < 2 * workers:
                 a = next(starts)
                 pending.append(pool.apply_async(collect_seeds, (suite, split, noise, range(a, a + block))))
             yield from pending.popleft().get()
+    finally:
+        # the blocks in flight finish before the pool closes: Pool.terminate() (what `with Pool()` does on exit)
+        # with tasks in flight can deadlock in CPython, and did here once, in the test suite
+        for r in pending:
+            r.wait(timeout=600)
+        if all(r.ready() for r in pending):
+            pool.close()
+        else:                   # a worker hung for ten minutes: nothing better is left
+            pool.terminate()
+        pool.join()
 
 
 def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True, noise=0.0, policy=None,
