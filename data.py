@@ -46,14 +46,6 @@ from model import ACT, IMG_NEXT, MAX_MEMORY, PAD, TEXT, THINK, FastTokenizer, Te
 
 FORMAT_VERSION = 2          # 2: BBox as location words
 EVAL_SEED_START = 1_000_000
-
-
-def check_eval_seeds(seed_start):
-    """Refuse an evaluation that would start below EVAL_SEED_START, on the demonstrations' layouts."""
-    if seed_start < EVAL_SEED_START:
-        raise ValueError(f"evaluation seeds start at {EVAL_SEED_START} (below it lie the training layouts), got "
-                         f"{seed_start}")
-    return seed_start
 TAKEOVER_SEED_START = 200_000    # recovery episodes (eval.py --takeover): training layouts the demos do not use
 HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
 N_IMG_NEXT = 16            # <img_next> tokens per sequence (paper: 16)
@@ -66,6 +58,14 @@ STATE_STATS = {"low": [*map(float, sim.EE_LOW), 0.0], "high": [*map(float, sim.E
 
 
 DEFAULT_EPISODES = {"single": 2400, "long": 600}   # 600 / 150 until the tenth round (README)
+
+
+def check_eval_seeds(seed_start):
+    """Refuse an evaluation that would start below EVAL_SEED_START, on the demonstrations' layouts."""
+    if seed_start < EVAL_SEED_START:
+        raise ValueError(f"evaluation seeds start at {EVAL_SEED_START} (below it lie the training layouts), got "
+                         f"{seed_start}")
+    return seed_start
 
 
 def regenerate_hint(path):

@@ -828,8 +828,8 @@ class Args:
     (what a perfect readout would give it)"""
     failures: str = ""
     """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
-    they fail, not only at the numbers; the episodes are replayed, which gives the same ones when the policy is
-    deterministic: --noise-scale 0 and --unstick 0, the defaults; else the captions say how each replay went)"""
+    they fail, not only at the numbers; the episodes are replayed, the same ones: rollout reseeds a sampling
+    policy's noise from each episode's seed)"""
     latency: bool = False
     """time every inference mode of the checkpoints in runs/ (stage1, stage2, stage3) on the same inputs"""
     latency_calls: int = 50

@@ -324,7 +324,7 @@ class PickPlaceEnv(gym.Env):
         self.data.qpos[:5] = [*start, FINGER_OPEN, FINGER_OPEN]
         self.data.ctrl[:] = [start[0], 0, start[1], 0, start[2], 0, FINGER_OPEN]
         self.setpoint, self.finger_target, self.t = start, FINGER_OPEN, 0
-        self.arrived, self.arrived_last, self.was_placed = {}, {}, set()   # when targets came in (_note_placements)
+        self.arrived, self.arrived_last, self.placed = {}, {}, set()   # targets in the container (_note_placements)
         mujoco.mj_forward(self.model, self.data)
         return self._info(False)
 
@@ -392,14 +392,13 @@ class PickPlaceEnv(gym.Env):
         return self._fingers_on(name) == self.finger_geoms
 
     def _note_placements(self):
-        """Record, per target, the first step it lay released in the container (`arrived`) and the last step it
-        came to (`arrived_last`): `long`'s success asks that they came in the named order."""
-        for name in self.task.targets:
-            now = self.in_container(name) and not self.held(name)
-            if now and name not in self.was_placed:
-                self.arrived.setdefault(name, self.t)
-                self.arrived_last[name] = self.t
-            self.was_placed = (self.was_placed | {name}) if now else (self.was_placed - {name})
+        """Update `placed`, the targets that lie released in the container now, and record per target the first step
+        it came to lie there (`arrived`) and the last (`arrived_last`): `long`'s success asks for the named order."""
+        now = {n for n in self.task.targets if self.in_container(n) and not self.held(n)}
+        for name in now - self.placed:
+            self.arrived.setdefault(name, self.t)
+            self.arrived_last[name] = self.t
+        self.placed = now
 
     def in_order(self):
         """Each target (after the first) last came to the container after the one named before it first lay there:
@@ -409,10 +408,10 @@ class PickPlaceEnv(gym.Env):
                    for a, b in zip(t, t[1:]))
 
     def _success(self):
+        """Every target in `placed` (this step's _note_placements) and at rest, put there in the named order."""
         for name in self.task.targets:
             dof = self.model.jnt_dofadr[self._body(name).jntadr[0]]
-            moving = np.linalg.norm(self.data.qvel[dof:dof + 3]) > 0.1
-            if not self.in_container(name) or self.held(name) or moving:
+            if name not in self.placed or np.linalg.norm(self.data.qvel[dof:dof + 3]) > 0.1:
                 return False
         return self.in_order()
 

@@ -241,15 +241,14 @@ def main(argv=None):
         state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
         box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head,
         memory=args.memory)
+    loaded = ckpt_path if args.resume else args.init
     fixed = {"dit_d_model": "d_model", "dit_layers": "n_layer", "dit_heads": "n_head", "n_future": "n_future",
              "tau_dist": "tau_dist", "flow_steps": "flow_steps", "box_head": "box_head"}
     clash = [f"--{a.replace('_', '-')} {getattr(args, a)} (it has {getattr(dit_cfg, f)})" for a, f in fixed.items()
              if warm and a in getattr(args, "given", ()) and getattr(args, a) != getattr(dit_cfg, f)]
     if clash:                            # a trained DiT keeps its shape and sampler: say so instead of ignoring them
-        raise SystemExit(f"{ckpt_path if args.resume else args.init} has a trained DiT, which keeps its own "
-                         f"settings: drop {', '.join(clash)}")
+        raise SystemExit(f"{loaded} has a trained DiT, which keeps its own settings: drop {', '.join(clash)}")
     grow = {}                            # parts added to a trained DiT: a world readout, the release memory
-    loaded = ckpt_path if args.resume else args.init
     for flag, part in (("world_head", "world readout"), ("memory", "release memory")):
         opt = flag.replace("_", "-")
         if warm and getattr(args, flag) and not getattr(dit_cfg, flag):
