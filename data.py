@@ -57,7 +57,7 @@ MINOR = 1 / 3              # an axis is named only if it is at least this fracti
 STATE_STATS = {"low": [*map(float, sim.EE_LOW), 0.0], "high": [*map(float, sim.EE_HIGH), 1.0]}
 
 
-DEFAULT_EPISODES = {"single": 2400, "long": 600}   # 600 / 150 until the tenth round (README)
+DEFAULT_EPISODES = {"single": 2400, "long": 600}   # 600 / 150 until the tenth round (EXPERIMENTS.md)
 
 
 def check_eval_seeds(seed_start):
@@ -343,7 +343,7 @@ class ReleaseMemory:
     steps), and the hand has let it go once the fingers are open again (OPEN_LEVEL) after an open command. Nothing
     of the sim's truth goes in, so a policy counts in closed loop exactly as the demonstrations are labelled (it also
     counts an object dropped outside the container). The VLM does not see whether the first object of `long` lies
-    in the container (README, fifteenth round); this count tells which of the named targets is current.
+    in the container (EXPERIMENTS.md, fifteenth round); this count tells which of the named targets is current.
 
     Per step: observe(opening) -> the count that this step's query reads; then command(close) with the step's
     gripper command."""
@@ -556,7 +556,7 @@ class GroundingQuestions:
         container's (SequenceDataset's place_box).
         placed: with task, the share of batch()'s scenes that are `long` ones with the first target already in the
         container (scene(placed=True)), whose task sample names the second target: the demonstrations show that turn
-        only with the hand just back from the container, which tells it (README, fifteenth round).
+        only with the hand just back from the container, which tells it (EXPERIMENTS.md, fifteenth round).
         pairs: with task, the share of batch()'s scenes that are minimal pairs (scene(pair=True)).
         memory_prompt: a task sample's prompt says that the hand has let go of one thing once the first target is
         placed (prompt_text), as the demonstrations' prompts do for a --memory-prompt model."""

@@ -38,7 +38,7 @@ TABLE_XY = np.array([0.21, 0.19])   # every object and container lies inside |x|
 FINGER_OPEN = 0.036                 # half-gap of the open fingers: object half-width + 1.1 cm of clearance
 FINGER_SPEED = FINGER_OPEN / 3      # the fingers close in about 3 steps, so "closing" is visible in the data
 HALF = 0.025                        # objects are 5 cm cubes and 5 cm x 5 cm cylinders: 6+ px wide at 64x64
-FINGER_PAD = 0.01                   # half-width of a finger pad along y (README, "Fourth round", measures 0.015)
+FINGER_PAD = 0.01                   # half-width of a finger pad along y (EXPERIMENTS.md, fourth round, measures 0.015)
 RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15), "blue": (0.12, 0.25, 0.9),
        "yellow": (0.95, 0.8, 0.05), "white": (0.92, 0.92, 0.92)}
 OBJECT_COLOURS, SHAPES = ("red", "green", "blue", "yellow"), ("cube", "cylinder")
@@ -423,14 +423,14 @@ HOLD_DIST = 0.025    # metres: a target farther than this from the end effector 
 SLOT_FIRST = 0.032   # metres: the first target of `long` goes this far before the container's centre
 SLOT_APART = 0.064   # and the second at least this far from wherever the first came to rest (centres) ...
 SLOT_MAX = 0.032     # ... but never farther than this from the centre
-if os.environ.get("LARA_SLOTS"):   # an experiment (README, twelfth round): LARA_SLOTS=first,apart,max in metres
+if os.environ.get("LARA_SLOTS"):   # an experiment (EXPERIMENTS.md, twelfth round): LARA_SLOTS=first,apart,max in metres
     SLOT_FIRST, SLOT_APART, SLOT_MAX = (float(v) for v in os.environ["LARA_SLOTS"].split(","))
 _SPOT = os.environ.get("LARA_SINGLE_SPOT", "centre")
 if _SPOT not in ("centre", "first"):
     raise SystemExit(f"LARA_SINGLE_SPOT={_SPOT!r}: use 'centre' (the default) or 'first'")
 SINGLE_AT_FIRST = _SPOT == "first"
 """`single`'s target goes to the container's centre (False), or to the spot of `long`'s first target (an experiment,
-LARA_SINGLE_SPOT=first: one spot for the first object in both suites, README, thirteenth round)"""
+LARA_SINGLE_SPOT=first: one spot for the first object in both suites, EXPERIMENTS.md, thirteenth round)"""
 
 
 def slot_offset(n_targets, index, first_rel):

@@ -73,7 +73,7 @@ class TrainArgs:
     first_frac: float = 0.0
     """share of each batch drawn from the frames of two-target (long) episodes spent on their first target. In long
     the hand works on the second, last-named object in more frames, and in single the one object is always named
-    last, so without it a model names the last-named object (README, sixth round; 0: off)"""
+    last, so without it a model names the last-named object (EXPERIMENTS.md, sixth round; 0: off)"""
 
 
 @dataclass
@@ -99,8 +99,8 @@ class Args(TrainArgs):
     gripper anywhere (--no-qa-task: questions only)"""
     qa_placed: float = 0.33
     """with --qa-task: the share of the fresh scenes that are `long` ones with the first target already in the
-    container, whose task sample names the second (data.GroundingQuestions' placed; 0: off; README, fifteenth and
-    sixteenth rounds)"""
+    container, whose task sample names the second (data.GroundingQuestions' placed; 0: off; EXPERIMENTS.md,
+    fifteenth and sixteenth rounds)"""
     qa_pairs: float = 0.0
     """with --qa-task: the share of the fresh scenes that are minimal pairs, a `long` scene as it is and with its first
     target placed, the one task sample naming the first target and the other the second (0: off)"""
@@ -108,7 +108,7 @@ class Args(TrainArgs):
     """the prompt says how many things the hand has let go so far (" #1" before the " @ ", data.prompt_text; counted
     from the robot's own opening and commands, data.ReleaseMemory), in the demonstrations and in the fresh scenes
     whose first target is placed, so that in `long` the VLM can tell which named target is current (not in the
-    paper; README, sixteenth round); Stages II and III keep it (--no-memory-prompt: the instruction alone)"""
+    paper; EXPERIMENTS.md, sixteenth round); Stages II and III keep it (--no-memory-prompt: the instruction alone)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4

@@ -55,7 +55,7 @@ class Args(TrainArgs):
     """train only the VLM's top this many transformer blocks and its final norm with the DiT: the vision encoder, the
     embeddings and the blocks below stay as Stage II left them, and the backward pass stops at them, a cheaper step
     (0: the whole VLM trains, the paper's; 4, the vision encoder frozen: single 74 and long 49 against 93 and 81,
-    at 0.74x the step; README, eighteenth round)"""
+    at 0.74x the step; EXPERIMENTS.md, eighteenth round)"""
     dit_d_model: int = 128
     """DiT width"""
     dit_layers: int = 4
@@ -79,15 +79,15 @@ class Args(TrainArgs):
     shift: int = 0
     """random-shift augmentation: move each current image by up to this many pixels, the border repeated (DrQ; not in
     the paper). 3: single 123-141 of 200 in four runs (mean 129.5), against 108-130 in four without it (mean 118);
-    long no better (README, seventh round, before the box labels moved with the image)"""
+    long no better (EXPERIMENTS.md, seventh round, before the box labels moved with the image)"""
     oracle_boxes: bool = False
     """a diagnostic, not a policy: the DiT also reads the true boxes of the current target and the container (8 more
     state numbers; eval.rollout hands them over from the sim). It measures what perfect perception would give the
-    same VLM and DiT (README, eighth round)"""
+    same VLM and DiT (EXPERIMENTS.md, eighth round)"""
     box_head: bool = True
     """the DiT reads the boxes of the current target and the container off the VLM states itself (model.BoxReadout,
     trained by L_box against the true boxes) and puts them beside the state, as --oracle-boxes does with the true
-    ones (not in the paper; README, ninth and tenth rounds)"""
+    ones (not in the paper; EXPERIMENTS.md, ninth and tenth rounds)"""
     w_box: float = 1.0
     """weight of L_box, the L1 error of the box readout (with --box-head)"""
     box_fresh: int = 4
@@ -96,8 +96,8 @@ class Args(TrainArgs):
     the demonstrations' (not in the paper; 0: off)"""
     box_placed: float = 0.5
     """the fraction of the --box-fresh scenes that are `long` ones with the first object already in the container,
-    so that the readout learns to move on to the second (0: off; 0.5 with --place-box: long 39% against 18, README,
-    eleventh round)"""
+    so that the readout learns to move on to the second (0: off; 0.5 with --place-box: long 39% against 18;
+    EXPERIMENTS.md, eleventh round)"""
     place_box: bool = True
     """with --box-head: the readout's second box is where the current target goes (the expert's slot in the
     container, data.place_bboxes), not the container's box: in `long` it tells the free spot for the second object
@@ -112,24 +112,25 @@ class Args(TrainArgs):
     (a model.BoxReadout of 3 numbers per query, trained by L_world, the L1 error against the sim's positions), and
     gets their offsets from the hand and from each other, which the expert steers by; with --init-stage stage3 it is
     added to the trained DiT (zero-initialised). It shares --box-teacher, --box-noise and --box-fresh with the box
-    readout (not in the paper; README, fourteenth round)"""
+    readout (not in the paper; EXPERIMENTS.md, fourteenth round)"""
     cond_drop: float = 0.0
     """the fraction of rows whose DiT sees the VLM states zeroed (the readouts still read them): those rows must act on
     the state and the boxes (and world offsets) alone, so that the DiT learns to steer by them (condition dropout,
-    as classifier-free guidance trains its unconditional model; not in the paper; 0: off; README, fourteenth round)"""
+    as classifier-free guidance trains its unconditional model; not in the paper; 0: off; EXPERIMENTS.md, fourteenth
+    round)"""
     place_shift: float = 0.0
     """teach the DiT to steer by its place input: on --place-shift-frac of the rows whose chunk lies in the carry,
     lowering and release of a target (data.steer_frames), move the place point it reads (the place box, and the world
     label's with --world-head) by up to this many metres in x and y, and relabel the chunk as the expert would have
-    steered for the moved goal (data.steer_chunks); the image stays as it is (not in the paper; 0: off; README,
+    steered for the moved goal (data.steer_chunks); the image stays as it is (not in the paper; 0: off; EXPERIMENTS.md,
     fourteenth round)"""
     place_shift_frac: float = 0.5
     """with --place-shift: the share of those rows that are moved"""
     memory: bool = True
     """the DiT and its readouts also read how many times the hand has held something and let it go, counted from
     the robot's own opening and gripper commands (data.ReleaseMemory), so that in `long` they know which named target
-    is current, which the VLM does not see (README, fifteenth and sixteenth rounds); with --init-stage stage3 it is
-    added to the trained DiT (zero-initialised). Not in the paper, whose policy acts on the current frame alone
+    is current, which the VLM does not see (EXPERIMENTS.md, fifteenth and sixteenth rounds); with --init-stage stage3
+    it is added to the trained DiT (zero-initialised). Not in the paper, whose policy acts on the current frame alone
     (--no-memory: off)"""
     memory_prompt: bool = False
     """the VLM's prompt says how many things the hand has let go (stage1_explicit.py --memory-prompt), from here on
