@@ -423,10 +423,12 @@ def readout_scores(records):
 
 class ReleaseWatch:
     """Wraps a policy (anything with reset(instruction) and act(obs)) for eval.rollout in `long` and records every
-    release of a target: it was in the fingers before the last action, which opened them, and is not now. Each
-    release gives the target's distance in x, y from its slot (sim.slot_offset, from where the first target rests
-    then), how high above its resting height it is let go ('drop'), and the hand's speed then (metres per step, over
-    the last two steps). Other attributes are the wrapped policy's, so that rollout hands it what it needs."""
+    release of a target: it was in the hand (held between both fingers, and touched by a finger ever since), the last
+    action opened them, and now no finger touches it; a push by one open finger is no release. Each release gives the
+    target's distance in x, y from its slot (sim.slot_offset, from where the first target rests then), how high above
+    its resting height it is let go ('drop'), and the hand's speed then (metres per step, over the last two steps).
+    eval.rollout calls episode_end() after the last step, so a release in the step that ends the episode counts too.
+    Other attributes are the wrapped policy's, so that rollout hands it what it needs."""
 
     def __init__(self, policy, env):
         self.policy, self.env, self.releases = policy, env, []
@@ -436,15 +438,25 @@ class ReleaseWatch:
 
     def reset(self, instruction):
         self.policy.reset(instruction)
-        self.held, self.opened, self.ee = None, False, collections.deque([self.env.ee_pos()] * 3, maxlen=3)
+        self.in_hand, self.opened = [False] * len(self.env.task.targets), False
+        self.ee = collections.deque([self.env.ee_pos()] * 3, maxlen=3)
 
     def act(self, obs):
+        self._note_releases()
+        a = self.policy.act(obs)
+        self.opened = bool(a[3] <= 0)
+        return a
+
+    def episode_end(self):
+        self._note_releases()
+
+    def _note_releases(self):
         env, task = self.env, self.env.task
-        held = [env.held(n) for n in task.targets]
         self.ee.append(env.ee_pos())
-        for i, (was, now) in enumerate(zip(self.held or held, held)):
-            if was and not now and self.opened:
-                p, c = env.body_pos(task.targets[i]), env.body_pos(task.container)
+        for i, name in enumerate(task.targets):
+            touched = env.held(name)
+            if self.in_hand[i] and not touched and self.opened:
+                p, c = env.body_pos(name), env.body_pos(task.container)
                 rest = c[2] + sim.BASE_TOP[task.kind(task.container)] + sim.HALF
                 r = {"target": i, "slot_err": float(np.linalg.norm(p[:2] - c[:2] - env.slot(i))),
                      "drop": float(p[2] - rest), "speed": float(np.linalg.norm(self.ee[-1] - self.ee[0]) / 2)}
@@ -453,9 +465,7 @@ class ReleaseWatch:
                     r["first_r"] = float(np.linalg.norm(first[:2] - c[:2]))
                     r["gap"] = float(np.linalg.norm(p[:2] - first[:2]))
                 self.releases.append(r)
-        a = self.policy.act(obs)
-        self.held, self.opened = held, bool(a[3] <= 0)
-        return a
+            self.in_hand[i] = env.grasped(name) or (self.in_hand[i] and touched)
 
 
 def release_scores(releases):

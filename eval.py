@@ -315,6 +315,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             causes["stacked"] |= bool(d[2] > STACK_DZ and np.linalg.norm(d[:2]) < STACK_DXY and not grip[1])
         if terminated or truncated:
             break
+    if hasattr(policy, "episode_end"):      # a watch (diagnostics.ReleaseWatch) that reads the last step too
+        policy.episode_end()
     marks = {"reached": reached[0], "closed on it": bool(closed_on), "lifted": lifted[0]}
     if len(targets) > 1:
         marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}

@@ -384,6 +384,58 @@ def test_release_watch_tells_a_placement_from_a_drop():
     env.close()
 
 
+class _PushesOpen:
+    """Lowers the open hand around the first target, then moves it sideways, so that one finger pushes the target,
+    and lifts away: the target is touched and let be, but never held."""
+    def __init__(self, env):
+        self.env, self.touched, self.grasped = env, False, False
+
+    def reset(self, instruction):
+        self.t = 0
+
+    def act(self, obs):
+        import sim
+        env = self.env
+        p, ee = env.body_pos(env.task.targets[0]), env.ee_pos()
+        self.touched |= env.held(env.task.targets[0])
+        self.grasped |= env.grasped(env.task.targets[0])
+        goal = (np.array([p[0], p[1], 0.09]) if self.t < 25 else np.array([p[0], p[1], 0.035]) if self.t < 40
+                else ee + (0.02, 0, 0) if self.t < 55 else ee + (0, 0, 0.02))
+        self.t += 1
+        return np.append(np.clip((goal - ee) / sim.MAX_DELTA, -1, 1), -1.0).astype(np.float32)
+
+
+def test_release_watch_counts_no_push_and_reads_the_last_step():
+    """A release is a target let go from between both fingers: one open finger pushing it is none. A release in the
+    step that ends the episode counts (rollout calls episode_end)."""
+    import sim
+    env = sim.PickPlaceEnv("long", holdout=ev.HOLDOUT, max_steps=80)
+    pusher = _PushesOpen(env)
+    watch = ev.ReleaseWatch(pusher, env)
+    ev.rollout(watch, env, ev.data.EVAL_SEED_START)
+    assert pusher.touched and not pusher.grasped and watch.releases == [], watch.releases
+    env.close()
+    # the step in which the expert's first target leaves the fingers, then an episode that ends right there
+    env = sim.PickPlaceEnv("long", holdout=ev.HOLDOUT)
+    obs, _ = env.reset(seed=ev.data.EVAL_SEED_START)
+    expert, held, last = sim.ScriptedExpert(env, seed=0), False, None
+    for t in range(env.max_steps):
+        obs, *_ = env.step(expert.act(obs))
+        name = env.task.targets[0]
+        if held and not env.held(name):
+            last = t
+            break
+        held = held or env.grasped(name)
+    env.close()
+    assert last is not None
+    for steps, n in ((last + 1, 1), (last, 0)):
+        env = sim.PickPlaceEnv("long", holdout=ev.HOLDOUT, max_steps=steps)
+        watch = ev.ReleaseWatch(_ExpertPolicy(env), env)
+        _, taken, *_ = ev.rollout(watch, env, ev.data.EVAL_SEED_START)
+        assert taken == steps and len(watch.releases) == n, (steps, watch.releases)
+        env.close()
+
+
 def test_place_gain_tells_a_dit_that_steers_by_the_place_point_from_one_that_does_not(sim_dataset):
     """diagnostics.place_gain moves the place point by 2 cm and reads the change of the first action, in the env's
     units: a DiT whose action follows its world input's place point one for one (1 = 2 cm a step) scores 1, one
