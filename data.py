@@ -548,7 +548,7 @@ class GroundingQuestions:
     itself, not only a question, is grounded where the gripper tells nothing."""
 
     def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0, pairs=0.0,
-                 memory_prompt=False):
+                 memory_prompt=False, skip=0):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
         task: the first sample of every scene is the scene's own task (see above), the rest are questions.
@@ -559,13 +559,20 @@ class GroundingQuestions:
         only with the hand just back from the container, which tells it (EXPERIMENTS.md, fifteenth round).
         pairs: with task, the share of batch()'s scenes that are minimal pairs (scene(pair=True)).
         memory_prompt: a task sample's prompt says that the hand has let go of one thing once the first target is
-        placed (prompt_text), as the demonstrations' prompts do for a --memory-prompt model."""
+        placed (prompt_text), as the demonstrations' prompts do for a --memory-prompt model.
+        skip: the scenes of the block that a run has drawn already (a resumed run: its checkpoint's qa_scenes), so
+        that it goes on with scenes it has not seen; `drawn` counts them, skip included."""
         self.tok, self.horizon, self.task, self.place_box = tok, horizon, task, place_box
         self.memory_prompt = memory_prompt
         self.placed, self.pairs = placed, pairs
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
-        self.next_seed = QA_SEED_START + QA_BLOCK * block
+        self.first_seed = QA_SEED_START + QA_BLOCK * block
+        self.next_seed = self.first_seed + skip
+
+    @property
+    def drawn(self):
+        return self.next_seed - self.first_seed
 
     def scene(self, n_questions, placed=False, pair=False):
         """One fresh scene and up to n_questions samples about different things in it. placed: a `long` scene whose

@@ -229,6 +229,19 @@ def mean_over_ranks(values):
     return dict(zip(values, (t / world_size()).tolist()))
 
 
+def scenes_drawn(*sources):
+    """The most fresh scenes that any process has drawn from its block of seeds (data.GroundingQuestions.drawn;
+    None: no source), saved in the checkpoint as qa_scenes: a resumed run skips that many instead of showing the
+    same scenes again. Every process must call it (an all-reduce under torchrun)."""
+    n = max([s.drawn for s in sources if s is not None], default=0)
+    if world_size() == 1:
+        return n
+    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+    t = torch.tensor([n], dtype=torch.int64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return int(t.item())
+
+
 def cleanup():
     """End of a torchrun run: leave the process group (nothing to do in a single process)."""
     if dist.is_initialized():
@@ -480,7 +493,8 @@ def main(argv=None):
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,
                                         placed=args.qa_placed, pairs=args.qa_pairs,
-                                        memory_prompt=args.memory_prompt) if args.qa_batch else None
+                                        memory_prompt=args.memory_prompt,
+                                        skip=ck.get("qa_scenes", 0) if args.resume else 0) if args.qa_batch else None
     print(f"stage1: {len(dataset)} samples, {count_params(model) / 1e6:.2f}M trainable parameters, device {device}")
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer([(params, args.lr)], args.weight_decay)
@@ -502,7 +516,7 @@ def main(argv=None):
     train_steps(opt, loss_fn, [model], args.steps, args, progress, start=start, after_step=after_step)
     save_on_rank0(ckpt_path, "stage1", model=model.state_dict(), model_config=asdict(model.cfg),
                   data_config=data_config(args), args=asdict(args), **data_parts(tok, fast),
-                  step=args.steps, metrics=progress.last, optimizer=opt.state_dict())
+                  step=args.steps, metrics=progress.last, optimizer=opt.state_dict(), qa_scenes=scenes_drawn(questions))
     print(f"stage1: saved {ckpt_path} at step {args.steps}")
     reliance = image_reliance((model, tok, fast, data_config(args)), dataset.data, n=64 if args.quick else 128)
     print("stage1: image reliance (loss with own images -> with images shuffled across the batch): " +

@@ -24,7 +24,8 @@ import numpy as np
 import data
 from model import N_THINK, build_model, load_checkpoint, load_tokenizers, vlm_losses
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, data_parts, make_optimizer,
-                             parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps)
+                             parse_config, question_loss, rank, save_on_rank0, scenes_drawn, setup, to_device,
+                             train_steps)
 
 
 @dataclass
@@ -82,8 +83,8 @@ def main(argv=None):
     datasets = {k: build_dataset(args.data, "stage1" if k == 0 else ("stage2", k), tok, fast, dcfg)
                 for k in range(N_SUB + 1)}
     rng = np.random.default_rng(args.seed)
-    questions = data.GroundingQuestions(tok, block=data.QA_STAGE2_BLOCK + rank(), seed=args.seed + done) \
-        if args.qa_batch else None
+    questions = data.GroundingQuestions(tok, block=data.QA_STAGE2_BLOCK + rank(), seed=args.seed + done,
+                                        skip=ck.get("qa_scenes", 0) if args.resume else 0) if args.qa_batch else None
     total = N_SUB * args.steps_per_substage
     progress = Progress(args.out, total, args.log_every, done * args.steps_per_substage, "stage2 ")
     model.train()
@@ -114,7 +115,7 @@ def main(argv=None):
         save_on_rank0(ckpt_path, "stage2", model=model.state_dict(), model_config=asdict(model.cfg),
                       data_config=dcfg, args=asdict(args), **data_parts(tok, fast),
                       stage1_args=ck.get("stage1_args", ck["args"]), substage=k,
-                      step=k * args.steps_per_substage, metrics=progress.last)
+                      step=k * args.steps_per_substage, metrics=progress.last, qa_scenes=scenes_drawn(questions))
         print(f"stage2: saved {ckpt_path} after sub-stage {k} (step {k * args.steps_per_substage})")
     return progress.last
 

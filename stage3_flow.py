@@ -27,8 +27,8 @@ import sim
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
                    load_tokenizers)
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, cot_mode, data_parts, make_optimizer,
-                             parse_config, question_loss, rank, save_on_rank0, setup, to_device, train_steps,
-                             world_size)
+                             parse_config, question_loss, rank, save_on_rank0, scenes_drawn, setup, to_device,
+                             train_steps, world_size)
 
 
 @dataclass
@@ -296,16 +296,18 @@ def main(argv=None):
     print(f"stage3: {len(dataset)} samples ({mode} sequences), DiT {count_params(dit) / 1e6:.2f}M, "
           f"VLM {sum(p.numel() for p in vlm_params) / 1e6:.2f}M trainable, device {device}")
 
-    questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start) \
+    skip = ck.get("qa_scenes", 0) if args.resume else 0     # the scenes of the block this run has drawn already
+    questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start, skip=skip) \
         if args.qa_batch and not args.freeze_vlm else None
 
     # --box-fresh draws its scenes from the same seed block as --qa-batch (the same layouts, other grippers)
     fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True,
-                                    place_box=dit_cfg.place_box, memory_prompt=dcfg["memory_prompt"]) \
+                                    place_box=dit_cfg.place_box, memory_prompt=dcfg["memory_prompt"], skip=skip) \
         if args.box_fresh else None
-    if fresh is not None and (args.steps - start) * max(1, args.box_fresh // world_size()) > data.QA_BLOCK:
+    if fresh is not None and skip + (args.steps - start) * max(1, args.box_fresh // world_size()) > data.QA_BLOCK:
         raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
-                         f"block of seeds holds ({data.QA_BLOCK} per process): fewer of them, or more processes")
+                         f"block of seeds holds ({data.QA_BLOCK} per process, {skip} of them drawn before a resume): "
+                         f"fewer of them, or more processes")
     tail = data.stage3_tail(tok)
     cam = None
     if args.place_shift:
@@ -363,7 +365,7 @@ def main(argv=None):
     save_on_rank0(ckpt_path, "stage3", model=model.state_dict(), model_config=asdict(model.cfg),
                   dit=dit.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
                   data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
-                  metrics=progress.last, optimizer=opt.state_dict())
+                  metrics=progress.last, optimizer=opt.state_dict(), qa_scenes=scenes_drawn(questions, fresh))
     print(f"stage3: saved {ckpt_path} at step {args.steps}")
     return progress.last
 

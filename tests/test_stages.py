@@ -536,6 +536,53 @@ def test_resume_continues_from_the_checkpoint_step(sim_dataset, tmp_path):
         stage1_explicit.main(base + ["--steps", "10", "--resume", "--cot", "none"])
 
 
+def test_a_resumed_run_goes_on_with_grounding_scenes_it_has_not_seen(sim_dataset, tmp_path, monkeypatch):
+    """The fresh grounding scenes are drawn from a block of seeds, one after the other; the checkpoint keeps how many
+    were drawn (qa_scenes), and a resumed Stage I, II or III starts past them instead of showing the same scenes
+    again (in Stage III the questions and the --box-fresh scenes share the block)."""
+    import data
+    from model import save_checkpoint
+    drawn, scene = [], data.GroundingQuestions.scene
+
+    def spy(self, *a, **k):
+        drawn.append(self.next_seed)
+        return scene(self, *a, **k)
+
+    monkeypatch.setattr(data.GroundingQuestions, "scene", spy)
+
+    def seeds(run):
+        drawn.clear()
+        run()
+        return sorted(set(drawn))
+
+    def check(first, then, out):
+        assert first and then and min(then) == max(first) + 1, (first, then)     # on from where it stopped
+        assert load_checkpoint(os.path.join(out, "ckpt.pt"))["qa_scenes"] == len(first) + len(then)
+
+    s1 = str(tmp_path / "s1")
+    run1 = ["--data", sim_dataset, "--out", s1, "--quick", "--log-every", "2"]
+    check(seeds(lambda: stage1_explicit.main(run1 + ["--steps", "2"])),
+          seeds(lambda: stage1_explicit.main(run1 + ["--steps", "4", "--resume"])), s1)
+
+    # Stage II resumes after its last finished sub-stage: its checkpoint cut after the first, with the scenes it drew
+    s2 = str(tmp_path / "s2")
+    run2 = ["--data", sim_dataset, "--out", s2, "--steps-per-substage", "2", "--batch-size", "4", "--qa-batch", "4",
+            "--log-every", "2"]
+    first = seeds(lambda: stage2_curriculum.main(run2 + ["--init", os.path.join(s1, "ckpt.pt")]))
+    ck = load_checkpoint(os.path.join(s2, "ckpt.pt"), "stage2")
+    save_checkpoint(os.path.join(s2, "ckpt.pt"), "stage2", **{k: v for k, v in ck.items() if k not in
+                                                              ("stage", "format")} | {"substage": 1})
+    check(first, seeds(lambda: stage2_curriculum.main(run2 + ["--resume"])), s2)
+
+    s3 = str(tmp_path / "s3")
+    run3 = ["--data", sim_dataset, "--out", s3, "--quick", "--qa-batch", "4", "--box-fresh", "2", "--log-every", "2"]
+    drawn.clear()
+    stage3_flow.main(run3 + ["--init", os.path.join(s2, "ckpt.pt"), "--steps", "2"])
+    assert len(drawn) > len(set(drawn))          # the same seeds: the questions' and the fresh scenes' block
+    first = sorted(set(drawn))
+    check(first, seeds(lambda: stage3_flow.main(run3 + ["--steps", "4", "--resume"])), s3)
+
+
 def test_missing_corrupt_and_wrong_stage_checkpoints_are_refused(sim_dataset, stage1_run, tmp_path):
     with pytest.raises(FileNotFoundError, match="run python stage1_explicit.py first"):
         stage2_curriculum.main(["--data", sim_dataset, "--init", str(tmp_path / "nope.pt"), "--quick"])
