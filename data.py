@@ -85,16 +85,22 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     policy (an object with reset(instruction) and act(obs)) drives the first `takeover` steps unrecorded, then the
     expert takes over from wherever the policy left the world (ScriptedExpert.resume) and only its part is recorded:
     the states a trained policy reaches, with the expert's way out of them (DAgger, Ross et al. 2011, with the expert
-    finishing the episode instead of labelling the policy's actions). None if the policy succeeded before."""
+    finishing the episode instead of labelling the policy's actions). None if the policy succeeded before.
+    The episode's release_start is what ReleaseMemory counts at its first recorded step: the releases the policy's
+    unrecorded part made (0 without a policy), so that its memory labels go on from there instead of from 0."""
     obs, info = env.reset(seed=seed)
-    task, expert = info["task"], sim.ScriptedExpert(env, seed=seed)
+    task, expert, memory = info["task"], sim.ScriptedExpert(env, seed=seed), ReleaseMemory()
     if policy is not None:
         policy.reset(info["instruction"])
         for _ in range(takeover):
-            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            memory.observe(obs["state"][3])
+            a = policy.act(obs)
+            memory.command(bool(a[3] > 0))
+            obs, _, terminated, truncated, info = env.step(a)
             if terminated or truncated:
                 return None
         expert.resume()
+    memory.observe(obs["state"][3])
     rng = np.random.default_rng([seed, 7])
     rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
                            "object_bboxes", "container_bbox")}
@@ -120,7 +126,7 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     ep = {k: np.asarray(v, np.float32 if k in ("object_pos", "container_pos", "object_bboxes", "container_bbox")
                         else None)
           for k, v in rec.items()}
-    ep["task"], ep["seed"] = task, seed
+    ep["task"], ep["seed"], ep["release_start"] = task, seed, memory.count
     return ep
 
 
@@ -367,9 +373,11 @@ class ReleaseMemory:
 
 
 
-def releases(opening, close_cmd):
-    """ReleaseMemory's count at every step of one episode: opening (T,) measured, close_cmd (T,) bool -> (T,) int."""
+def releases(opening, close_cmd, start=0):
+    """ReleaseMemory's count at every step of one episode: opening (T,) measured, close_cmd (T,) bool -> (T,) int;
+    start: the releases before the first step (a takeover episode's release_start)."""
     mem, out = ReleaseMemory(), np.zeros(len(opening), np.int64)
+    mem.count = int(start)
     for t, (o, c) in enumerate(zip(opening, close_cmd)):
         out[t] = mem.observe(o)
         mem.command(bool(c))
@@ -379,7 +387,8 @@ def releases(opening, close_cmd):
 def release_counts(d):
     """releases() of every episode of a loaded dataset, concatenated: (T,) int."""
     s = d["episode_starts"]
-    return np.concatenate([releases(d["states"][a:b, 3], d["actions"][a:b, 3] > 0) for a, b in zip(s[:-1], s[1:])]
+    return np.concatenate([releases(d["states"][a:b, 3], d["actions"][a:b, 3] > 0, n)
+                           for a, b, n in zip(s[:-1], s[1:], d["release_start"])]
                           + [np.zeros(0, np.int64)])
 
 
@@ -400,13 +409,14 @@ def annotate_episode(ep):
 PER_STEP = ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos", "object_bboxes",
             "container_bbox", "segment", "segment_target", "gripper", "bbox", "cot_subtask", "cot_bbox",
             "cot_reasoning")
-PER_EPISODE = ("seeds", "instructions", "target_names", "container_names")
+PER_EPISODE = ("seeds", "instructions", "target_names", "container_names", "release_start")
 
 
 def save_dataset(path, episodes, suite):
     arrays = {k: np.concatenate([ep[k] for ep in episodes]) for k in PER_STEP}
     arrays["episode_starts"] = np.cumsum([0] + [len(ep["actions"]) for ep in episodes])
     arrays["seeds"] = np.array([ep["seed"] for ep in episodes])
+    arrays["release_start"] = np.array([ep.get("release_start", 0) for ep in episodes], np.int64)
     arrays["instructions"] = np.array([ep["task"].instruction for ep in episodes])
     arrays["target_names"] = np.array([[ep["task"].names[n] for n in ep["task"].targets] for ep in episodes])
     arrays["container_names"] = np.array([ep["task"].names[ep["task"].container] for ep in episodes])
@@ -455,8 +465,10 @@ def _load_file(path):
     if version != FORMAT_VERSION:
         raise ValueError(f"dataset {path} has format version {version}, this data.py reads version {FORMAT_VERSION}: "
                          f"{regenerate_hint(path)}")
-    missing = [k for k in PER_STEP + PER_EPISODE + ("episode_starts", "suite") if k not in d]
     starts = d.get("episode_starts", np.zeros(1, int))
+    if "release_start" not in d:      # written before takeover episodes kept it: every episode starts at 0
+        d["release_start"] = np.zeros(len(starts) - 1, np.int64)
+    missing = [k for k in PER_STEP + PER_EPISODE + ("episode_starts", "suite") if k not in d]
     if missing or any(len(d[k]) != starts[-1] for k in PER_STEP if k in d) or \
             any(len(d[k]) != len(starts) - 1 for k in PER_EPISODE if k in d):
         raise ValueError(f"dataset {path} is inconsistent (missing {missing} or arrays of the wrong length): "

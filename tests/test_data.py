@@ -83,6 +83,40 @@ class Fumbler:
         return np.array([0.0, 0.0, -1.0, 1.0 if self.calls > 4 else -1.0], np.float32)
 
 
+class ExpertDriver:
+    """The scripted expert as the policy that drives before a takeover."""
+    def __init__(self, env, seed):
+        self.env, self.seed = env, seed
+
+    def reset(self, instruction):
+        self.expert = sim.ScriptedExpert(self.env, seed=self.seed)
+
+    def act(self, obs):
+        return self.expert.act(obs)
+
+
+def test_a_takeover_episode_counts_the_releases_of_the_policys_part(tmp_path):
+    """ReleaseMemory's labels of a takeover episode go on from the releases the unrecorded policy made: a policy
+    that placed the first object of `long` before the takeover leaves the recorded part starting at 1, not at 0."""
+    env = sim.PickPlaceEnv("long", holdout=sim.HOLDOUT, max_steps=2 * sim.MAX_STEPS["long"])
+    plain = data.record_episode(env, 3)
+    assert plain["release_start"] == 0
+    counts = data.releases(plain["states"][:, 3], plain["actions"][:, 3] > 0)
+    k = int(np.flatnonzero(counts == 1)[0]) + 2              # the policy's part ends after the first release
+    ep = data.record_episode(env, 3, policy=ExpertDriver(env, 3), takeover=k)
+    assert ep is not None and ep["release_start"] == 1
+    ep.update(data.annotate_episode(ep))
+    path = str(tmp_path / "takeover.npz")
+    data.save_dataset(path, [ep], "long")
+    m = data.release_counts(data.load_dataset(path))
+    assert m[0] == 1 and m[-1] == 2, m                        # the first object's release before, the second's after
+    with np.load(path) as z:                                  # a file written before release_start: every count from 0
+        arrays = {k: z[k] for k in z.files if k != "release_start"}
+    np.savez(str(tmp_path / "older.npz"), **arrays)
+    assert data.release_counts(data.load_dataset(str(tmp_path / "older.npz")))[0] == 0
+    env.close()
+
+
 def test_takeover_records_only_the_experts_way_out():
     env = sim.PickPlaceEnv("single", holdout=sim.HOLDOUT, max_steps=2 * sim.MAX_STEPS["single"])
     policy, k = Fumbler(), 10
