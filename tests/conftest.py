@@ -1,11 +1,31 @@
-"""Shared fixtures: one small real dataset from the sim, collected once per test session."""
+"""Shared fixtures: one small real dataset from the sim, collected once per test process.
+
+The suite runs on two pytest-xdist workers (pytest.ini: `-n 2 --dist loadgroup`). A test file whose tests share an
+expensive module fixture (a trained stage, the quick pipeline, the torchrun runs) is one xdist group, so that one
+worker trains it once; the long group goes first, and the other worker takes everything else meanwhile."""
 import os
 
 import pytest
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # the workers share the machine's cores: each caps torch at its share, whatever a script under test asks for (on
+    # 2 cores a Stage I step takes 130-156 ms with 1 thread and 118-134 with 2, so two workers of one thread each do
+    # nearly twice the work of one with two)
+    _share = max(1, (os.cpu_count() or 2) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "2")))
+    _set_num_threads = torch.set_num_threads
+    torch.set_num_threads = lambda n: _set_num_threads(max(1, min(int(n), _share)))
 torch.set_num_threads(2)
+
+FIRST = ("test_stages.py", "test_pipeline.py", "test_ddp.py")     # the longest groups, longest first
+
+
+def pytest_collection_modifyitems(items):
+    """The long groups first, so that they start at once and the short tests fill the other worker around them."""
+    rank = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(os.path.basename(item.fspath), len(FIRST)))
 
 
 @pytest.fixture(scope="session")

@@ -12,6 +12,8 @@ import torch
 import stage1_explicit
 from model import load_checkpoint
 
+pytestmark = pytest.mark.xdist_group("ddp")   # one worker runs its module fixtures, once
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -7,6 +7,8 @@ import pytest
 
 import eval as ev
 
+pytestmark = pytest.mark.xdist_group("pipeline")   # one worker runs its module fixtures, once
+
 
 @pytest.fixture(scope="module")
 def quick_root(tmp_path_factory):
