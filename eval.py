@@ -43,7 +43,8 @@ NOISE_SCALE = 0.0        # std of the DiT's starting noise at inference: 0 (the 
                          # episodes where 1 (the trained distribution) did in 48.5%, on the same 200 seeds
 FLOW_STEPS = 1           # the DiT's Euler steps at inference (trained checkpoints say 4, the official code's): from
                          # zero noise one step returns the velocity at tau = 0, the DiT's estimate of the mean chunk;
-                         # it succeeded in 144 of 200 single episodes where 4 steps did in 132 (EXPERIMENTS.md, third round)
+                         # it succeeded in 144 of 200 single episodes where 4 steps did in 132 (EXPERIMENTS.md, third
+                         # round)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -408,7 +409,8 @@ def latency(policies, n_calls=50, seed=0, threads=None):
         pol.reset(obs_list[0][1])
         pol.chunk(obs_list[0][0])
     # the modes take turns on each observation, so that a load on the machine that comes and goes slows them alike
-    # (timed one mode after the other, a busy spell slowed one mode and not the others: EXPERIMENTS.md, seventh round)
+    # (timed one mode after the other, a busy spell slowed one mode and not the others: EXPERIMENTS.md, seventh
+    # round)
     times = {name: [] for name in policies}
     for obs, instr in obs_list:
         for name, pol in policies.items():
