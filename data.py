@@ -86,8 +86,9 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     expert takes over from wherever the policy left the world (ScriptedExpert.resume) and only its part is recorded:
     the states a trained policy reaches, with the expert's way out of them (DAgger, Ross et al. 2011, with the expert
     finishing the episode instead of labelling the policy's actions). None if the policy succeeded before.
-    The episode's release_start is what ReleaseMemory counts at its first recorded step: the releases the policy's
-    unrecorded part made (0 without a policy), so that its memory labels go on from there instead of from 0."""
+    The episode's release_start is ReleaseMemory's state (state()) before its first recorded step, after the
+    policy's unrecorded part (all zeros without a policy): its memory labels go on from there, a release under way
+    at the takeover included, exactly as one memory over the whole episode would count."""
     obs, info = env.reset(seed=seed)
     task, expert, memory = info["task"], sim.ScriptedExpert(env, seed=seed), ReleaseMemory()
     if policy is not None:
@@ -100,7 +101,6 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
             if terminated or truncated:
                 return None
         expert.resume()
-    memory.observe(obs["state"][3])
     rng = np.random.default_rng([seed, 7])
     rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
                            "object_bboxes", "container_bbox")}
@@ -126,7 +126,7 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     ep = {k: np.asarray(v, np.float32 if k in ("object_pos", "container_pos", "object_bboxes", "container_bbox")
                         else None)
           for k, v in rec.items()}
-    ep["task"], ep["seed"], ep["release_start"] = task, seed, memory.count
+    ep["task"], ep["seed"], ep["release_start"] = task, seed, memory.state()
     return ep
 
 
@@ -354,8 +354,14 @@ class ReleaseMemory:
     Per step: observe(opening) -> the count that this step's query reads; then command(close) with the step's
     gripper command."""
 
-    def __init__(self):
-        self.count, self.closed_for, self.holding, self.letting_go, self.opening = 0, 0, False, False, 1.0
+    def __init__(self, state=(0, 0, 0, 0)):
+        """state: what state() returned, to go on counting where another memory stopped (a takeover episode)."""
+        self.count, self.closed_for, holding, letting_go = (int(v) for v in state)
+        self.holding, self.letting_go, self.opening = bool(holding), bool(letting_go), 1.0
+
+    def state(self):
+        """[count, closed_for, holding, letting_go]: all that the next observe and command read."""
+        return [self.count, self.closed_for, int(self.holding), int(self.letting_go)]
 
     def observe(self, opening):
         self.opening = float(opening)
@@ -372,12 +378,10 @@ class ReleaseMemory:
             self.closed_for, self.holding = 0, False
 
 
-
-def releases(opening, close_cmd, start=0):
+def releases(opening, close_cmd, start=(0, 0, 0, 0)):
     """ReleaseMemory's count at every step of one episode: opening (T,) measured, close_cmd (T,) bool -> (T,) int;
-    start: the releases before the first step (a takeover episode's release_start)."""
-    mem, out = ReleaseMemory(), np.zeros(len(opening), np.int64)
-    mem.count = int(start)
+    start: the memory's state before the first step (a takeover episode's release_start)."""
+    mem, out = ReleaseMemory(start), np.zeros(len(opening), np.int64)
     for t, (o, c) in enumerate(zip(opening, close_cmd)):
         out[t] = mem.observe(o)
         mem.command(bool(c))
@@ -416,7 +420,8 @@ def save_dataset(path, episodes, suite):
     arrays = {k: np.concatenate([ep[k] for ep in episodes]) for k in PER_STEP}
     arrays["episode_starts"] = np.cumsum([0] + [len(ep["actions"]) for ep in episodes])
     arrays["seeds"] = np.array([ep["seed"] for ep in episodes])
-    arrays["release_start"] = np.array([ep.get("release_start", 0) for ep in episodes], np.int64)
+    arrays["release_start"] = np.array([ep.get("release_start", ReleaseMemory().state()) for ep in episodes],
+                                       np.int64).reshape(len(episodes), 4)
     arrays["instructions"] = np.array([ep["task"].instruction for ep in episodes])
     arrays["target_names"] = np.array([[ep["task"].names[n] for n in ep["task"].targets] for ep in episodes])
     arrays["container_names"] = np.array([ep["task"].names[ep["task"].container] for ep in episodes])
@@ -467,7 +472,7 @@ def _load_file(path):
                          f"{regenerate_hint(path)}")
     starts = d.get("episode_starts", np.zeros(1, int))
     if "release_start" not in d:      # written before takeover episodes kept it: every episode starts at 0
-        d["release_start"] = np.zeros(len(starts) - 1, np.int64)
+        d["release_start"] = np.zeros((len(starts) - 1, 4), np.int64)
     missing = [k for k in PER_STEP + PER_EPISODE + ("episode_starts", "suite") if k not in d]
     if missing or any(len(d[k]) != starts[-1] for k in PER_STEP if k in d) or \
             any(len(d[k]) != len(starts) - 1 for k in PER_EPISODE if k in d):
@@ -482,7 +487,7 @@ def merge_datasets(ds):
     single suite (one target) are padded to the long suite's two targets with NaN (numbers) or "" (names)."""
     def cat(key):
         arrays = [d[key] for d in ds]
-        if arrays[0].ndim < 2 or key == "images":
+        if arrays[0].ndim < 2 or key in ("images", "release_start"):     # not per target
             return np.concatenate(arrays)
         width = max(a.shape[1] for a in arrays)
         fill = "" if arrays[0].dtype.kind == "U" else np.nan

@@ -2,7 +2,8 @@
 
 The suite runs on two pytest-xdist workers (pytest.ini: `-n 2 --dist loadgroup`). A test file whose tests share an
 expensive module fixture (a trained stage, the quick pipeline, the torchrun runs) is one xdist group, so that one
-worker trains it once; the long group goes first, and the other worker takes everything else meanwhile."""
+worker trains it once. xdist hands out the biggest groups first (it orders its work by size), one to each worker;
+the short tests go to whichever worker is nearly done."""
 import os
 
 import pytest
@@ -18,14 +19,6 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     _set_num_threads = torch.set_num_threads
     torch.set_num_threads = lambda n: _set_num_threads(max(1, min(int(n), _share)))
 torch.set_num_threads(2)
-
-FIRST = ("test_stages.py", "test_pipeline.py", "test_ddp.py")     # the longest groups, longest first
-
-
-def pytest_collection_modifyitems(items):
-    """The long groups first, so that they start at once and the short tests fill the other worker around them."""
-    rank = {name: i for i, name in enumerate(FIRST)}
-    items.sort(key=lambda item: rank.get(os.path.basename(item.fspath), len(FIRST)))
 
 
 @pytest.fixture(scope="session")

@@ -89,27 +89,41 @@ class ExpertDriver:
         self.env, self.seed = env, seed
 
     def reset(self, instruction):
-        self.expert = sim.ScriptedExpert(self.env, seed=self.seed)
+        self.expert, self.opening, self.close = sim.ScriptedExpert(self.env, seed=self.seed), [], []
 
     def act(self, obs):
-        return self.expert.act(obs)
+        a = self.expert.act(obs)
+        self.opening.append(obs["state"][3])
+        self.close.append(a[3] > 0)
+        return a
 
 
 def test_a_takeover_episode_counts_the_releases_of_the_policys_part(tmp_path):
-    """ReleaseMemory's labels of a takeover episode go on from the releases the unrecorded policy made: a policy
-    that placed the first object of `long` before the takeover leaves the recorded part starting at 1, not at 0."""
+    """ReleaseMemory's labels of a takeover episode go on from where the unrecorded policy left the memory, exactly as
+    one memory over the whole episode counts: a policy that placed the first object of `long` before the takeover
+    leaves the recorded part starting at 1, not 0, and a release under way at the takeover (the fingers opening, or
+    holding with the open command still to come) is counted too."""
     env = sim.PickPlaceEnv("long", holdout=sim.HOLDOUT, max_steps=2 * sim.MAX_STEPS["long"])
     plain = data.record_episode(env, 3)
-    assert plain["release_start"] == 0
-    counts = data.releases(plain["states"][:, 3], plain["actions"][:, 3] > 0)
-    k = int(np.flatnonzero(counts == 1)[0]) + 2              # the policy's part ends after the first release
-    ep = data.record_episode(env, 3, policy=ExpertDriver(env, 3), takeover=k)
-    assert ep is not None and ep["release_start"] == 1
+    assert plain["release_start"] == [0, 0, 0, 0]
+    whole = data.releases(plain["states"][:, 3], plain["actions"][:, 3] > 0)
+    first = int(np.flatnonzero(whole == 1)[0])           # the step whose query first reads one release
+    opened = int(np.flatnonzero(plain["actions"][:first, 3] <= 0)[-1])    # ... and the open command that made it
+    for k in sorted({opened - 2, opened, opened + 1, first, first + 2}):   # before, during and after the release
+        driver = ExpertDriver(env, 3)
+        ep = data.record_episode(env, 3, policy=driver, takeover=k)
+        assert ep is not None and len(driver.opening) == k
+        got = data.releases(ep["states"][:, 3], ep["actions"][:, 3] > 0, ep["release_start"])
+        one = data.releases(np.concatenate([driver.opening, ep["states"][:, 3]]),       # one memory, all the steps
+                            np.concatenate([driver.close, ep["actions"][:, 3] > 0]))
+        assert np.array_equal(got, one[k:]) and got[-1] == 2, (k, ep["release_start"], got)
+    ep = data.record_episode(env, 3, policy=ExpertDriver(env, 3), takeover=first + 2)
     ep.update(data.annotate_episode(ep))
     path = str(tmp_path / "takeover.npz")
     data.save_dataset(path, [ep], "long")
     m = data.release_counts(data.load_dataset(path))
     assert m[0] == 1 and m[-1] == 2, m                        # the first object's release before, the second's after
+    assert data.release_counts(data.merge_datasets([data.load_dataset(path)] * 2))[0] == 1
     with np.load(path) as z:                                  # a file written before release_start: every count from 0
         arrays = {k: z[k] for k in z.files if k != "release_start"}
     np.savez(str(tmp_path / "older.npz"), **arrays)
