@@ -599,6 +599,9 @@ class GroundingQuestions:
         the first target's place tells apart (a minimal pair); the questions are about the placed scene."""
         env = self.envs["long" if placed or pair else "single" if self.rng.random() < 0.5 else "long"]
         assert self.next_seed < EVAL_SEED_START
+        if self.next_seed >= self.first_seed + QA_BLOCK:   # the next block is another stage's or process's scenes
+            raise RuntimeError(f"the grounding questions have drawn all {QA_BLOCK} scenes of their block of seeds "
+                               f"(many resumes?): train fewer steps, or start a fresh run")
         info = env.reset_world(seed=self.next_seed)     # it renders once things are where they go
         self.next_seed += 1
         task = info["task"]

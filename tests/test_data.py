@@ -497,6 +497,11 @@ def test_grounding_questions_ask_about_every_kind_of_thing_with_its_true_box(sin
             matched += bool(names) and np.allclose(env.bbox(names[0]), b["boxes"][i, 0].numpy(), atol=1e-6)
     assert matched == 4
     assert data.QA_SEED_START <= qa.next_seed - 1 < data.EVAL_SEED_START
+    # each block of seeds is one user's: a run that has drawn all of its block stops instead of taking the next one's
+    last = data.GroundingQuestions(tok, seed=0, skip=data.QA_BLOCK - 1)
+    last.batch(1, per_scene=1)
+    with pytest.raises(RuntimeError, match="all 50000 scenes of their block"):
+        last.batch(1, per_scene=1)
     assert len(tok.encode("where is the red cube")) == 5                        # the question words are in the vocab
 
 
