@@ -219,12 +219,16 @@ def world_size():
     return dist.get_world_size() if dist.is_initialized() else 1
 
 
+def collective_device():
+    """Where a collective's tensor must live: the GPU under nccl, the CPU under gloo."""
+    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
+
+
 def mean_over_ranks(values):
     """{name: float} averaged over the processes, so rank 0 logs the mean over the global batch."""
     if world_size() == 1:
         return values
-    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
-    t = torch.tensor(list(values.values()), dtype=torch.float64, device=device)
+    t = torch.tensor(list(values.values()), dtype=torch.float64, device=collective_device())
     dist.all_reduce(t)
     return dict(zip(values, (t / world_size()).tolist()))
 
@@ -236,8 +240,7 @@ def scenes_drawn(*sources):
     n = max([s.drawn for s in sources if s is not None], default=0)
     if world_size() == 1:
         return n
-    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu"
-    t = torch.tensor([n], dtype=torch.int64, device=device)
+    t = torch.tensor([n], dtype=torch.int64, device=collective_device())
     dist.all_reduce(t, op=dist.ReduceOp.MAX)
     return int(t.item())
 
