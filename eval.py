@@ -564,6 +564,40 @@ def run_ablations(root, B, timer, evaluate):
     return out
 
 
+def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2):
+    """One variant of ABLATIONS trained as long as the main run (Budget's s1, s2 and s3; the quick budget with quick),
+    with the flags the pipeline's reduced-budget ablation gives it (Stage III with --box-fresh 0, as every variant),
+    into runs/ablations_main/<slug>; then evaluated on `single` and `long` (Budget's eval_single and eval_long
+    episodes, or `episodes` each) in the mode it was trained for and, unless that is nocot, without CoT at inference.
+    Every stage trains with `threads` torch threads. Writes results/ablation_<slug>.json and returns what it
+    holds."""
+    names = {slug(n): n for n in ABLATIONS}
+    if slug(name) not in names:
+        raise SystemExit(f"--ablation {name!r}: use one of " + ", ".join(repr(n) for n in ABLATIONS))
+    name = names[slug(name)]
+    B = QUICK_BUDGET if quick else Budget()
+    f1, f2, _ = ABLATIONS[name]
+    runs = f"{root}/runs/ablations_main/{slug(name)}"
+    th = ["--threads", str(threads)]
+    times = train_main(root, B, runs, flags1=f1 + th, flags2=None if f2 is None else f2 + th,
+                       flags3=["--box-fresh", "0"] + th, s1=B.s1, s2=B.s2, s3=B.s3)
+    evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
+                                 log_every=25)
+    out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
+           "machine": machine_line(), "train_s": times, "results": {}}
+    trained = Policy(f"{runs}/stage3/ckpt.pt").mode
+    for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
+        pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode)
+        for suite, n in (("single", B.eval_single), ("long", B.eval_long)):
+            r = out["results"][f"{mode} {suite}"] = evaluate(pol, suite, episodes or n)
+            print(f"ablation {name!r} at the main budget, inference {mode}, {suite}: {pct(r)}; " +
+                  ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()), flush=True)
+    os.makedirs(f"{root}/results", exist_ok=True)
+    with open(f"{root}/results/ablation_{slug(name)}.json", "w") as f:
+        json.dump(out, f, indent=1, default=str)
+    return out
+
+
 def main_policies(runs, **dit_kw):
     """The main run's policies, one per inference mode, for the modes table and the latency benchmark. dit_kw: the
     DiT's sampler (noise_scale, flow_steps) for the two Stage III modes."""
@@ -866,6 +900,11 @@ class Args:
     """write recovery data to this .npz: the --ckpt policy drives --episodes training episodes of --suite (seeds from
     data.TAKEOVER_SEED_START) for a random number of steps, then the scripted expert takes over and finishes; only
     the expert's part is recorded (train on it with stage3_flow.py --init-stage stage3)"""
+    ablation: str = ""
+    """train this variant of the CoT ablation (a name of eval.ABLATIONS, or its slug: no_cot, latent_visual_cot, ...)
+    at the main run's budget on --root's data/ (--quick: the quick budget and its episodes), every stage with
+    --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
+    inference; writes results/ablation_<slug>.json"""
     bench_model: bool = False
     """time the model on this machine, untrained weights on real sequences of --bench-data: forward + backward of a
     Stage I and a Stage II (k = 3) batch of 32, the parts of one action chunk, one chunk per inference mode"""
@@ -901,7 +940,7 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
-                                "place_gain", "placements", "takeover", "bench_model") if getattr(args, f)), None)
+                                "place_gain", "placements", "takeover", "bench_model", "ablation") if getattr(args, f)), None)
     if command is not None:
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
@@ -987,6 +1026,9 @@ def main(argv=None):
                       f"{100 * sim.SLOT_FIRST:.1f}); the second is let go a median {100 * v['gap']:.1f} cm from it, "
                       f"nearer than an object is wide in {100 * v['no_room']:.0f}%")
         return r
+    if args.ablation:
+        return ablation_main_budget(args.root, args.ablation, args.quick, args.seed,
+                                    None if args.quick else args.episodes, args.threads)
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:
