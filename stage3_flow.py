@@ -288,6 +288,11 @@ def main(argv=None):
         trained = [] if args.freeze_vlm else [*model.blocks[model.cfg.n_layer - args.vlm_layers:], model.ln_f]
         for part in trained:
             part.requires_grad_(True)
+    asks = bool(args.qa_batch) and not args.freeze_vlm      # go on co-training on the grounding questions
+    if not asks:
+        # the grounding head serves only L_ground of the questions: nothing reaches it here, and DDP (torchrun)
+        # stops at a trained parameter that no loss reaches
+        model.vision.ground.requires_grad_(False)
     vlm_params = [p for p in model.parameters() if p.requires_grad]
     groups = [(list(dit.parameters()), args.dit_lr)] + ([(vlm_params, args.lr)] if vlm_params else [])
     opt = make_optimizer(groups, args.weight_decay)
@@ -298,7 +303,7 @@ def main(argv=None):
 
     skip = ck.get("qa_scenes", 0) if args.resume else 0     # the scenes of the block this run has drawn already
     questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start, skip=skip) \
-        if args.qa_batch and not args.freeze_vlm else None
+        if asks else None
 
     # --box-fresh draws its scenes from the same seed block as --qa-batch (the same layouts, other grippers)
     fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True,

@@ -1,6 +1,6 @@
 """Stage I on two processes (torchrun, DDP over gloo on CPU): both ranks end with the same weights and the same EMA
 target, the loss falls, only rank 0 prints and logs, each metrics line records the world size, and a run resumes
-from its checkpoint under torchrun."""
+from its checkpoint under torchrun. Stages II and III run under torchrun too, and their ranks agree."""
 import json
 import os
 import subprocess
@@ -17,20 +17,20 @@ pytestmark = pytest.mark.xdist_group("ddp")   # one worker runs its module fixtu
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def torchrun(args, dump, n=2):
-    """Run stage1_explicit.py on n processes; every rank saves its final weights to dump/rank{r}.pt."""
+def torchrun(args, dump, n=2, script="stage1_explicit.py"):
+    """Run a stage's script on n processes; every rank saves its final weights to dump/rank{r}.pt."""
     os.makedirs(dump, exist_ok=True)
     env = {**os.environ, "LARA_DUMP_RANKS": str(dump), "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n),
-           "stage1_explicit.py", *args]
+           script, *args]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, f"torchrun failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     return r.stdout
 
 
-def rank_weights(dump):
-    """[rank 0's model state dict, rank 1's]"""
-    return [torch.load(os.path.join(dump, f"rank{r}.pt"))[0] for r in (0, 1)]
+def rank_weights(dump, part=0):
+    """[rank 0's state dict of the part-th trained module (0: the VLM, 1: Stage III's DiT), rank 1's]"""
+    return [torch.load(os.path.join(dump, f"rank{r}.pt"))[part] for r in (0, 1)]
 
 
 @pytest.fixture(scope="module")
@@ -88,3 +88,22 @@ def test_global_batch_must_divide_by_the_number_of_processes(monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "3")                            # as torchrun --nproc_per_node 3 would
     with pytest.raises(SystemExit, match="use a multiple of 3"):
         stage1_explicit.main(["--batch-size", "8", "--quick"])
+
+
+def test_stages_2_and_3_train_under_torchrun_and_their_ranks_agree(ddp_run, sim_dataset, tmp_path):
+    """Every parameter that a stage trains must get a gradient on every rank, or DDP stops at the second step (Stage
+    III's default once trained the VLM's grounding head, which only the grounding questions reach)."""
+    s1, _, _ = ddp_run
+    quick = ["--data", sim_dataset, "--quick", "--threads", "1", "--log-every", "1"]
+    s2, s3 = str(tmp_path / "stage2"), str(tmp_path / "stage3")
+    torchrun(["--init", os.path.join(s1, "ckpt.pt"), "--out", s2, "--steps-per-substage", "2", *quick],
+             str(tmp_path / "dump2"), script="stage2_curriculum.py")
+    log = torchrun(["--init", os.path.join(s2, "ckpt.pt"), "--out", s3, "--steps", "3", *quick],
+                   str(tmp_path / "dump3"), script="stage3_flow.py")
+    assert "stage3 step 3/3" in log
+    for dump, parts in (("dump2", (0,)), ("dump3", (0, 1))):
+        for part in parts:
+            w0, w1 = rank_weights(str(tmp_path / dump), part)
+            differ = [k for k in w0 if not torch.equal(w0[k], w1[k])]
+            assert not differ, f"{dump}, module {part}: the ranks diverged in {differ[:5]}"
+    assert all(r["world_size"] == 2 for r in metrics(s3))
