@@ -598,6 +598,29 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     return out
 
 
+def ablation_table(root):
+    """The markdown table of the results/ablation_<slug>.json files that `--ablation` wrote under root, in the order
+    of ABLATIONS (a variant without a file is left out)."""
+    rows = []
+    for name, (_, _, marks) in ABLATIONS.items():
+        path = f"{root}/results/ablation_{slug(name)}.json"
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            d = json.load(f)
+        res, cells = d["results"], []
+        trained = next(k.split()[0] for k in res)
+        for mode in (trained, "nocot"):      # a variant trained without CoT has no second pair
+            cells += [pct(res[f"{mode} {suite}"]) if mode != trained or not cells else "-" for suite in ("single", "long")]
+        minutes = "+".join(f"{v / 60:.0f}" for v in d["train_s"].values())
+        rows.append((*marks, name, trained, *cells, minutes, d["machine"]))
+    if not rows:
+        raise SystemExit(f"no results/ablation_*.json under {root}: run python eval.py --ablation NAME first")
+    return md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
+                     "single, no CoT at inference", "long, no CoT at inference", "training min (I+II+III)",
+                     "machine"], rows)
+
+
 def main_policies(runs, **dit_kw):
     """The main run's policies, one per inference mode, for the modes table and the latency benchmark. dit_kw: the
     DiT's sampler (noise_scale, flow_steps) for the two Stage III modes."""
@@ -905,6 +928,8 @@ class Args:
     at the main run's budget on --root's data/ (--quick: the quick budget and its episodes), every stage with
     --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
     inference; writes results/ablation_<slug>.json"""
+    ablation_table: bool = False
+    """print the markdown table of the results/ablation_<slug>.json files under --root (written by --ablation)"""
     bench_model: bool = False
     """time the model on this machine, untrained weights on real sequences of --bench-data: forward + backward of a
     Stage I and a Stage II (k = 3) batch of 32, the parts of one action chunk, one chunk per inference mode"""
@@ -940,7 +965,7 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
-                                "place_gain", "placements", "takeover", "bench_model", "ablation") if getattr(args, f)), None)
+                                "place_gain", "placements", "takeover", "bench_model", "ablation", "ablation_table") if getattr(args, f)), None)
     if command is not None:
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
@@ -1026,6 +1051,10 @@ def main(argv=None):
                       f"{100 * sim.SLOT_FIRST:.1f}); the second is let go a median {100 * v['gap']:.1f} cm from it, "
                       f"nearer than an object is wide in {100 * v['no_room']:.0f}%")
         return r
+    if args.ablation_table:
+        table = ablation_table(args.root)
+        print(table)
+        return table
     if args.ablation:
         return ablation_main_budget(args.root, args.ablation, args.quick, args.seed,
                                     None if args.quick else args.episodes, args.threads)

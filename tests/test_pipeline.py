@@ -158,3 +158,21 @@ def test_perturbed_rollouts_see_perturbed_images():
     clean, _ = env.reset(seed=ev.data.EVAL_SEED_START)
     assert np.array_equal(seen.seen[0], 255 - clean["image"])
     env.close()
+
+
+def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quick_root):
+    """eval.py --ablation NAME (here at the quick budget): the variant's own flags (latent visual CoT: no CoT text,
+    img_next kept, no curriculum), evaluated on both suites, written to results/ and into the table."""
+    out = ev.main(["--ablation", "latent_visual_cot", "--quick", "--root", quick_root])
+    runs = os.path.join(quick_root, "runs", "ablations_main", "latent_visual_cot")
+    dcfg = ev.load_checkpoint(os.path.join(runs, "stage1", "ckpt.pt"), "stage1")["data_config"]
+    assert dcfg["cot"] == "none" and dcfg["img_next"]
+    assert not os.path.exists(os.path.join(runs, "stage2"))                  # this variant has no curriculum
+    assert ev.load_checkpoint(os.path.join(runs, "stage3", "ckpt.pt"), "stage3")["step"] == ev.QUICK_BUDGET.s3
+    assert {k: r["n"] for k, r in out["results"].items()} == {"nocot single": ev.QUICK_BUDGET.eval_single,
+                                                               "nocot long": ev.QUICK_BUDGET.eval_long}
+    with open(os.path.join(quick_root, "results", "ablation_latent_visual_cot.json")) as f:
+        assert json.load(f)["results"].keys() == out["results"].keys()
+    assert "| x | x | v | latent visual CoT | nocot | " in ev.ablation_table(quick_root)
+    with pytest.raises(SystemExit, match="use one of 'no CoT'"):
+        ev.main(["--ablation", "latent everything", "--quick", "--root", quick_root])
