@@ -768,6 +768,20 @@ def stage3_tail(tok, n_think=3):
             "role": role}
 
 
+def fresh_tail(tok, mode, img_next=True):
+    """What follows the prompt in a Stage III sequence of `mode` that has no CoT text to write: "stage3"'s latent
+    block (stage3_tail), or "nocot"'s 16 <img_next> tokens (img_next, the "latent visual CoT" ablation) or nothing
+    (the "no CoT" one), as SequenceDataset(mode, img_next, actions=False) writes it. A fresh scene has no expert, so
+    no CoT text: the explicit "stage1" sequences get none (ValueError)."""
+    if mode == "stage3":
+        return stage3_tail(tok)
+    if mode != "nocot":
+        raise ValueError(f"mode {mode!r}: a fresh scene has no CoT text to write; only 'stage3' and 'nocot' sequences")
+    ids = [tok.img_next_id] * N_IMG_NEXT if img_next else []
+    return {"tokens": ids, "types": [IMG_NEXT] * len(ids), "cot_mask": [False] * len(ids),
+            "act_mask": [False] * len(ids), "role": [0] * len(ids)}
+
+
 def build_tokenizers(dataset, horizon=HORIZON, scale=10.0, max_vocab=256):
     """(TextTokenizer, FastTokenizer) fitted on a training dataset (a path or load_dataset's dict)."""
     d = load_dataset(dataset) if isinstance(dataset, str) else dataset

@@ -271,8 +271,8 @@ def main(argv=None):
     if (args.box_fresh or args.box_teacher) and dit.boxes is None:
         print("stage3: no box readout (--no-box-head), so --box-fresh, --box-teacher and --place-box are off")
         args = replace(args, box_fresh=0, box_teacher=0.0)
-    if args.box_fresh and mode != "stage3":     # the ablation variants without a curriculum
-        print(f"stage3: --box-fresh off: fresh scenes are written as Stage III sequences, this model acts on {mode!r}")
+    if args.box_fresh and mode == "stage1":     # the ablation variants that write their CoT text
+        print("stage3: --box-fresh off: a fresh scene has no CoT text, and this model writes one (explicit sequences)")
         args = replace(args, box_fresh=0)
     # no action tokens in any mode: the DiT attends to every hidden state, and a FAST chunk in them would hand it the
     # answer in training that inference (eval.generate) never has (the ablations' "stage1" and "nocot" modes had it);
@@ -313,7 +313,7 @@ def main(argv=None):
         raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
                          f"block of seeds holds ({data.QA_BLOCK} per process, {skip} of them drawn before a resume): "
                          f"fewer of them, or more processes")
-    tail = data.stage3_tail(tok)
+    tail = data.fresh_tail(tok, mode, dcfg["img_next"]) if args.box_fresh else None
     cam = None
     if args.place_shift:
         if dit.boxes is None or not dit_cfg.place_box:
