@@ -819,3 +819,17 @@ def test_memory_prompt_says_how_many_things_the_hand_has_let_go(long, toks):
     texts = [tok.decode(row[row > 0].tolist()) for row in b["instr"]]
     assert texts[0].endswith(" #1 @ ") and b["memory"][0] == 1             # the task sample, first target placed
     assert not any("#" in t for t in texts[1:]) and (b["memory"][1:] == 0).all()   # the questions
+
+
+def test_fresh_tail_is_what_each_stage3_sequence_has_after_its_prompt(single):
+    """data.fresh_tail(tok, mode, img_next): a fresh scene's sample ends exactly as a demonstration's Stage III sample
+    of that mode (no action tokens): the latent block for "stage3", the img_next block for the latent-visual "nocot"
+    variant, nothing for the no-CoT one. The explicit "stage1" sequences have a CoT text, which no fresh scene has."""
+    tok, fast = data.build_tokenizers(single)
+    for mode, img_next in (("stage3", True), ("nocot", True), ("nocot", False)):
+        tail = data.fresh_tail(tok, mode, img_next)
+        s = data.SequenceDataset(single, tok, fast, mode=mode, img_next=img_next, actions=False)[5]
+        assert {k: s[k] for k in tail} == tail, (mode, img_next)
+    assert len(data.fresh_tail(tok, "nocot", True)["tokens"]) == data.N_IMG_NEXT
+    with pytest.raises(ValueError, match="no CoT text"):
+        data.fresh_tail(tok, "stage1")

@@ -632,3 +632,28 @@ def test_help_explains_every_flag(script, capsys):
     out = capsys.readouterr().out
     assert e.value.code == 0 and "--steps" in out and "--seed" in out
     assert "%%" not in out and ("56% at 6000 steps" in out or script is not stage3_flow)
+
+
+def test_stage3_of_a_no_cot_model_trains_its_box_readout_on_fresh_scenes_too(sim_dataset, tmp_path, capsys,
+                                                                             monkeypatch):
+    """--box-fresh works for the ablation variants that write no CoT text ("nocot" sequences): the fresh scenes ride
+    in the same VLM pass and end as the demonstrations' rows do (here with the img_next block of the latent-visual
+    variant). Only a model that writes its CoT text turns it off, since a fresh scene has none."""
+    from model import IMG_NEXT, PAD
+    s1 = str(tmp_path / "s1")
+    stage1_explicit.main(["--data", sim_dataset, "--out", s1, "--steps", "2", "--cot", "none", "--qa-batch", "0",
+                          *SMALL])
+    seen, real = [], stage3_flow.dit_condition
+
+    def spy(model, batch):
+        seen.append(batch["types"].clone())
+        return real(model, batch)
+    monkeypatch.setattr(stage3_flow, "dit_condition", spy)
+    stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(s1, "ckpt.pt"), "--init-stage", "stage1",
+                      "--out", str(tmp_path / "s3"), "--steps", "2", "--batch-size", "4", "--box-fresh", "2",
+                      "--dit-d-model", "32", "--dit-layers", "2", "--log-every", "1"])
+    assert "--box-fresh off" not in capsys.readouterr().out
+    assert all(0 < r["L_box_fresh"] < 1 for r in metrics(str(tmp_path / "s3")))
+    assert all(len(types) == 4 + 2 for types in seen)                         # 4 demonstrations + 2 fresh scenes
+    for types in seen:
+        assert [row[row != PAD][-1].item() for row in types] == [IMG_NEXT] * 6
