@@ -548,8 +548,8 @@ def run_ablations(root, B, timer, evaluate):
     base, out, trained = f"{root}/runs/ablations", {}, set()
     for name, (f1, f2, _) in ABLATIONS.items():
         runs, s1dir = f"{base}/{slug(name)}", f"{base}/stage1_{slug(' '.join(f1)) or 'full'}"
-        # the box readout learns on the demonstrations alone: fresh scenes need the Stage III sequence, which the
-        # variants without a curriculum do not write, and every variant gets the same Stage III
+        # the box readout learns on the demonstrations alone: a fresh scene has no CoT text for the explicit variant
+        # to write (data.fresh_tail), and every variant gets the same Stage III
         timer.run(f"ablation: train {name}", train_main, root, B, runs, flags1=f1, flags2=f2, flags3=["--box-fresh", "0"],
                   s1=B.abl_s1, s2=B.abl_s2, s3=B.abl_s3, batch=16, s1dir=s1dir, train_s1=s1dir not in trained)
         trained.add(s1dir)
