@@ -126,19 +126,25 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
                                  "--out", str(tmp_path / "clash"), "--dit-layers", "3", "--flow-steps", "2"])
 
 
+def record_dit_types(monkeypatch):
+    """Make stage3_flow.dit_condition record the token types of every batch it conditions the DiT on; returns the list
+    they go into."""
+    seen, real = [], stage3_flow.dit_condition
+
+    def spy(model, batch):
+        seen.append(batch["types"].clone())
+        return real(model, batch)
+    monkeypatch.setattr(stage3_flow, "dit_condition", spy)
+    return seen
+
+
 def test_stage3_from_a_stage1_model_never_shows_the_dit_the_action_tokens(sim_dataset, stage1_run, tmp_path,
                                                                           monkeypatch):
     """The ablation variants without a curriculum (--init-stage stage1) keep their explicit-CoT sequences in Stage
     III, but never the " Action:" FAST chunk: the DiT attends to every hidden state, so those tokens would hand it the
     answer in training, and eval.generate never has them. Each row ends with the img_next tokens, as at inference."""
     from model import ACT, IMG_NEXT, PAD
-    seen = []
-    real = stage3_flow.dit_condition
-
-    def spy(model, batch):
-        seen.append(batch["types"].clone())
-        return real(model, batch)
-    monkeypatch.setattr(stage3_flow, "dit_condition", spy)
+    seen = record_dit_types(monkeypatch)
     stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--init-stage", "stage1",
                       "--out", str(tmp_path / "s3"), "--steps", "2", "--batch-size", "4", "--dit-d-model", "64",
                       "--dit-layers", "2", "--log-every", "1"])
@@ -643,12 +649,7 @@ def test_stage3_of_a_no_cot_model_trains_its_box_readout_on_fresh_scenes_too(sim
     s1 = str(tmp_path / "s1")
     stage1_explicit.main(["--data", sim_dataset, "--out", s1, "--steps", "2", "--cot", "none", "--qa-batch", "0",
                           *SMALL])
-    seen, real = [], stage3_flow.dit_condition
-
-    def spy(model, batch):
-        seen.append(batch["types"].clone())
-        return real(model, batch)
-    monkeypatch.setattr(stage3_flow, "dit_condition", spy)
+    seen = record_dit_types(monkeypatch)
     stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(s1, "ckpt.pt"), "--init-stage", "stage1",
                       "--out", str(tmp_path / "s3"), "--steps", "2", "--batch-size", "4", "--box-fresh", "2",
                       "--dit-d-model", "32", "--dit-layers", "2", "--log-every", "1"])
