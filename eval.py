@@ -585,7 +585,7 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
            "machine": machine_line(), "train_s": times, "results": {}}
-    trained = Policy(f"{runs}/stage3/ckpt.pt").mode
+    trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
     for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
         pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode)
         for suite, n in (("single", B.eval_single), ("long", B.eval_long)):
@@ -608,10 +608,10 @@ def ablation_table(root):
             continue
         with open(path) as f:
             d = json.load(f)
-        res, cells = d["results"], []
-        trained = next(k.split()[0] for k in res)
-        for mode in (trained, "nocot"):      # a variant trained without CoT has no second pair
-            cells += [pct(res[f"{mode} {suite}"]) if mode != trained or not cells else "-" for suite in ("single", "long")]
+        res = d["results"]
+        trained = next(k.split()[0] for k in res)          # the keys are "<mode> <suite>", the trained mode first
+        second = "nocot" if trained != "nocot" else None    # a variant trained without CoT has no second pair
+        cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
         minutes = "+".join(f"{v / 60:.0f}" for v in d["train_s"].values())
         rows.append((*marks, name, trained, *cells, minutes, d["machine"]))
     if not rows:
@@ -965,7 +965,8 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
-                                "place_gain", "placements", "takeover", "bench_model", "ablation", "ablation_table") if getattr(args, f)), None)
+                                "place_gain", "placements", "takeover", "bench_model", "ablation", "ablation_table")
+                    if getattr(args, f)), None)
     if command is not None:
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
