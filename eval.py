@@ -465,10 +465,7 @@ class Budget:
     eval_long: int = 100
     eval_holdout: int = 50
     eval_modes: int = 50            # episodes for the other modes (explicit CoT, Stage II FAST, no CoT)
-    abl_s1: int = 400               # ablation variants: reduced budget
-    abl_s2: int = 60
-    abl_s3: int = 250
-    abl_eval: int = 50
+    erank_s1: int = 400             # Stage I steps of the with- and without-EMA models of the latent analysis
     robust_eval: int = 50
     latency_calls: int = 50
     bbox_eval: int = 100            # evaluation seeds for the t = 0 BBox IoU
@@ -478,7 +475,7 @@ class Budget:
 
 
 QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, s2=3, s3=8, eval_single=2, eval_long=1,
-                      eval_holdout=1, eval_modes=1, abl_s1=4, abl_s2=2, abl_s3=4, abl_eval=1, robust_eval=1,
+                      eval_holdout=1, eval_modes=1, erank_s1=4, robust_eval=1,
                       latency_calls=3, bbox_eval=2, reliance_samples=16, max_steps=16,
                       quick=True)
 
@@ -541,26 +538,15 @@ def slug(name):
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
-def run_ablations(root, B, timer, evaluate):
-    """Every variant of the paper's CoT ablation on a reduced budget (Stage I variants with the same flags share one
-    checkpoint), each evaluated on `single`; plus the LaRA variant evaluated without CoT, and a no-EMA Stage I for
-    the effective-rank analysis. Returns {name: {"dir", "result", "mode"}}."""
-    base, out, trained = f"{root}/runs/ablations", {}, set()
-    for name, (f1, f2, _) in ABLATIONS.items():
-        runs, s1dir = f"{base}/{slug(name)}", f"{base}/stage1_{slug(' '.join(f1)) or 'full'}"
-        # the box readout learns on the demonstrations alone: a fresh scene has no CoT text for the explicit variant
-        # to write (data.fresh_tail), and every variant gets the same Stage III
-        timer.run(f"ablation: train {name}", train_main, root, B, runs, flags1=f1, flags2=f2, flags3=["--box-fresh", "0"],
-                  s1=B.abl_s1, s2=B.abl_s2, s3=B.abl_s3, batch=16, s1dir=s1dir, train_s1=s1dir not in trained)
-        trained.add(s1dir)
-        pol = Policy(f"{runs}/stage3/ckpt.pt")
-        r = timer.run(f"ablation: eval {name}", evaluate, pol, "single", B.abl_eval)
-        out[name] = {"dir": runs, "result": r, "mode": pol.mode}
-    pol = Policy(f"{out[LARA_ABL]['dir']}/stage3/ckpt.pt", mode="nocot")
-    r = timer.run("ablation: eval LaRA without CoT at inference", evaluate, pol, "single", B.abl_eval)
-    out["LaRA, infer w/o CoT"] = {"dir": out[LARA_ABL]["dir"], "result": r, "mode": "nocot"}
-    timer.run("ablation: train no-EMA Stage I", train_main, root, B, f"{base}/no_ema", flags1=["--no-ema"],
-              flags3=None, s1=B.abl_s1, batch=16)
+def ema_stage1s(root, B, timer):
+    """The two Stage I models of the effective-rank analysis, with and without the EMA target, at a reduced budget
+    (B.erank_s1 steps, batch 16). Returns {label: checkpoint path}."""
+    base, out = f"{root}/runs/erank", {}
+    for label, sub, flags in (("with EMA (tau_v = 0.99)", "ema", []), ("without EMA (tau_v = 0)", "no_ema",
+                                                                        ["--no-ema"])):
+        timer.run(f"latent analysis: train Stage I {label}", train_main, root, B, f"{base}/{sub}", flags1=flags,
+                  flags3=None, s1=B.erank_s1, batch=16)
+        out[label] = f"{base}/{sub}/stage1/ckpt.pt"
     return out
 
 
@@ -598,27 +584,44 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     return out
 
 
-def ablation_table(root):
-    """The markdown table of the results/ablation_<slug>.json files that `--ablation` wrote under root, in the order
-    of ABLATIONS (a variant without a file is left out)."""
-    rows = []
-    for name, (_, _, marks) in ABLATIONS.items():
+def ablation_results(root):
+    """{name: what results/ablation_<slug>.json under root holds} for each variant of ABLATIONS that --ablation
+    has trained there."""
+    out = {}
+    for name in ABLATIONS:
         path = f"{root}/results/ablation_{slug(name)}.json"
-        if not os.path.exists(path):
+        if os.path.exists(path):
+            with open(path) as f:
+                out[name] = json.load(f)
+    return out
+
+
+def ablation_tables(root):
+    """The CoT ablation of results/ablation_<slug>.json under root as two markdown tables: every variant in its
+    trained mode and without CoT at inference, and the paper's CoT-at-inference table. A variant without a file
+    reads "not run" and names the command that runs it."""
+    found, rows = ablation_results(root), []
+    for name, (_, _, marks) in ABLATIONS.items():
+        if name not in found:
+            rows.append((*marks, name, f"not run: `python eval.py --ablation {slug(name)}`", *["-"] * 6))
             continue
-        with open(path) as f:
-            d = json.load(f)
-        res = d["results"]
+        res = found[name]["results"]
         trained = next(k.split()[0] for k in res)          # the keys are "<mode> <suite>", the trained mode first
         second = "nocot" if trained != "nocot" else None    # a variant trained without CoT has no second pair
         cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
-        minutes = "+".join(f"{v / 60:.0f}" for v in d["train_s"].values())
-        rows.append((*marks, name, trained, *cells, minutes, d["machine"]))
-    if not rows:
-        raise SystemExit(f"no results/ablation_*.json under {root}: run python eval.py --ablation NAME first")
-    return md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
-                     "single, no CoT at inference", "long, no CoT at inference", "training min (I+II+III)",
-                     "machine"], rows)
+        minutes = "+".join(f"{v / 60:.0f}" for v in found[name]["train_s"].values())
+        rows.append((*marks, name, trained, *cells, minutes, found[name]["machine"]))
+
+    def cell(name, mode):
+        res = found.get(name, {}).get("results", {})
+        return [pct(res[f"{mode} {s}"]) if f"{mode} {s}" in res else "not run" for s in ("single", "long")]
+    return (md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
+                      "single, no CoT at inference", "long, no CoT at inference", "training min (I+II+III)",
+                      "machine"], rows),
+            md_table(["setting", "single", "long"],
+                     [("train w/o CoT, infer w/o CoT", *cell("no CoT", "nocot")),
+                      ("train w/ CoT (LaRA), infer w/o CoT", *cell(LARA_ABL, "nocot")),
+                      ("train w/ CoT (LaRA), infer w/ CoT", *cell(LARA_ABL, "latent"))]))
 
 
 def main_policies(runs, **dit_kw):
@@ -668,9 +671,7 @@ def pipeline(args):
     modes = {name: S["single"] if p is lara else timer.run(f"eval: {name}", evaluate, p, "single", B.eval_modes)
              for name, p in pols.items()}
     lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
-    abl = run_ablations(root, B, timer, evaluate)
-    # the main run's model with and without thinking: the ablation-budget models do not act (0 clean), so their
-    # perturbed cells could only read 0 too
+    # the main run's model with and without thinking
     nocot = "no CoT at inference + DiT (Stage III)"
     robust_pols = {"LaRA (main run)": (lara, first_episodes(S["single"], B.robust_eval, seed0)),
                    "no CoT at inference + DiT (main run)": (pols[nocot], first_episodes(modes[nocot], B.robust_eval,
@@ -682,8 +683,7 @@ def pipeline(args):
                 f"robustness: {pname}, {qname}", evaluate, p, "single", B.robust_eval, perturb=fn)
     train_path = f"{root}/data/single.npz,{root}/data/long.npz"
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
-             for name, ck in (("with EMA (tau_v = 0.99)", f"{root}/runs/ablations/stage1_full/ckpt.pt"),
-                              ("without EMA (tau_v = 0)", f"{root}/runs/ablations/no_ema/stage1/ckpt.pt"))}
+             for name, ck in ema_stage1s(root, B, timer).items()}
     reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
     explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
     grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval,
@@ -695,7 +695,7 @@ def pipeline(args):
     captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
                          [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"],
                          max_steps=B.max_steps or None)
-    summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions,
+    summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, erank, role_acc, captions,
                             reliance, grounding)
     with open(f"{res_dir}/summary.md", "w") as f:
         f.write(summary)
@@ -710,7 +710,7 @@ def pipeline(args):
 TARGETS = {"single": 0.9, "long": 0.7}   # the issue's targets for the LaRA policy
 
 
-def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust, erank, role_acc, captions,
+def write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, erank, role_acc, captions,
                   reliance, grounding):
     cmd = "python eval.py --pipeline" + (" --quick" if B.quick else "")
     out = ["# LaRA-VLA-small: results", "",
@@ -777,17 +777,15 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, abl, robust,
             "size); noise std on 0-255 as in the paper.", "",
             md_table(["method"] + qs, [(p, *(pct(robust[p, q]) for q in qs)) for p in
                                        dict.fromkeys(k[0] for k in robust)]), ""]
-    out += ["## Ablation: forms of CoT supervision (reduced budget, `single`)", "",
-            f"Each variant: Stage I {B.abl_s1} steps, Stage II 3 x {B.abl_s2} (latent variants only), Stage III "
-            f"{B.abl_s3}, batch 16; all act through the DiT.", "",
-            md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "success % [95% CI] (n)",
-                      "inference"], [(*ABLATIONS[n][2], n, pct(abl[n]["result"]), abl[n]["mode"])
-                                     for n in ABLATIONS]), ""]
-    out += ["## CoT supervision vs inference-time reasoning (reduced budget, `single`)", "",
-            md_table(["setting", "success % [95% CI] (n)"],
-                     [("train w/o CoT, infer w/o CoT", pct(abl["no CoT"]["result"])),
-                      ("train w/ CoT, infer w/o CoT", pct(abl["LaRA, infer w/o CoT"]["result"])),
-                      ("train w/ CoT, infer w/ CoT", pct(abl[LARA_ABL]["result"]))]), ""]
+    abl = ablation_tables(args.root)
+    out += ["## Ablation: forms of CoT supervision (the main run's budget)", "",
+            f"Each variant trained by `python eval.py --ablation NAME`, not by the pipeline (here about an hour "
+            f"each): Stage I {B.s1} steps, Stage II 3 x {B.s2} (latent text variants only), Stage III {B.s3} with "
+            "`--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
+            "the DiT. The pipeline tabulates the results/ablation_*.json that it finds under its root, each row "
+            f"with the machine that trained and evaluated it; success % [95% CI] (n), evaluation seeds from "
+            f"{data.EVAL_SEED_START}.", "", abl[0], "",
+            "## CoT supervision vs inference-time reasoning (the same runs)", "", abl[1], ""]
     out += ["## Does the policy look at the image?", "",
             f"The main Stage I model's losses on {B.reliance_samples} training samples with their own images and "
             "with the images shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and "
@@ -1053,9 +1051,11 @@ def main(argv=None):
                       f"nearer than an object is wide in {100 * v['no_room']:.0f}%")
         return r
     if args.ablation_table:
-        table = ablation_table(args.root)
-        print(table)
-        return table
+        if not ablation_results(args.root):
+            raise SystemExit(f"no results/ablation_*.json under {args.root}: run python eval.py --ablation NAME first")
+        tables = "\n\n".join(ablation_tables(args.root))
+        print(tables)
+        return tables
     if args.ablation:
         return ablation_main_budget(args.root, args.ablation, args.quick, args.seed,
                                     None if args.quick else args.episodes, args.threads)

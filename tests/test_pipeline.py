@@ -23,6 +23,7 @@ def test_quick_pipeline_writes_every_table_and_figure(quick_root):
                     "## Ablation: forms of CoT supervision", "## CoT supervision vs inference-time reasoning",
                     "## Does the policy look at the image?", "## Latent analysis", "## Rollouts"):
         assert section in text, f"summary.md lacks {section}"
+    assert "| latent text CoT | not run: `python eval.py --ablation latent_text_cot` |" in text   # no --ablation run
     for png in ("rollouts.png", "latents_pca.png", "bbox_attention.png"):
         with open(os.path.join(quick_root, "results", png), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
@@ -160,7 +161,7 @@ def test_perturbed_rollouts_see_perturbed_images():
     env.close()
 
 
-def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quick_root):
+def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quick_root, tmp_path):
     """eval.py --ablation NAME (here at the quick budget): the variant's own flags (latent visual CoT: no CoT text,
     img_next kept, no curriculum), evaluated on both suites, written to results/ and into the table."""
     out = ev.main(["--ablation", "latent_visual_cot", "--quick", "--root", quick_root])
@@ -173,6 +174,11 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
                                                                "nocot long": ev.QUICK_BUDGET.eval_long}
     with open(os.path.join(quick_root, "results", "ablation_latent_visual_cot.json")) as f:
         assert json.load(f)["results"].keys() == out["results"].keys()
-    assert "| x | x | v | latent visual CoT | nocot | " in ev.ablation_table(quick_root)
+    variants, at_inference = ev.ablation_tables(quick_root)
+    assert "| x | x | v | latent visual CoT | nocot | " in variants
+    assert "| no CoT | not run: `python eval.py --ablation no_cot` |" in variants     # the variants not trained here
+    assert "| train w/ CoT (LaRA), infer w/ CoT | not run | not run |" in at_inference
+    with pytest.raises(SystemExit, match="no results/ablation_.*json under"):
+        ev.main(["--ablation-table", "--root", str(tmp_path)])
     with pytest.raises(SystemExit, match="use one of 'no CoT'"):
         ev.main(["--ablation", "latent everything", "--quick", "--root", quick_root])
