@@ -262,7 +262,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     it), 'closed on it' (the first time the policy closed the fingers, the end effector was that near it: the grasp
     was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the
     failures happen. With two targets (`long`) also 'placed' (the first one lay released in the container at some
-    step) and 'reached 2nd' and 'lifted 2nd' (the same marks for the second target), in LONG_MARKS order, and then
+    step) and 'reached 2nd' and 'lifted 2nd' (the same marks for the second target, counted only once the first is
+    placed, so that each mark is a step of the one before), in LONG_MARKS order, and then
     the causes of failure (LONG_CAUSES), each true if the episode failed and it happened at some step: '2nd first'
     (the second target rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on
     the first: its centre STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area
@@ -279,6 +280,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     targets = env.task.targets
     rest_z = [env.body_pos(n)[2] for n in targets]
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
+    second = {"reached 2nd": False, "lifted 2nd": False}     # the second target's marks, after the first is placed
     held = [False] * len(targets)
     closed_on = None                 # where the first close command found the hand: near the first target or not
     hand = collections.deque(maxlen=IDLE_STEPS)    # the end effector's last positions, for 'idle hand'
@@ -314,13 +316,16 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             causes["2nd first"] |= lifted[1] and not lifted[0]     # lifted marks never reset
             d = env.body_pos(targets[1]) - env.body_pos(targets[0])
             causes["stacked"] |= bool(d[2] > STACK_DZ and np.linalg.norm(d[:2]) < STACK_DXY and not grip[1])
+            if placed:
+                second["reached 2nd"] |= bool(np.linalg.norm(hand[-1] - env.body_pos(targets[1])) < GRASP_TOL)
+                second["lifted 2nd"] |= bool(env.body_pos(targets[1])[2] > rest_z[1] + LIFT_Z)
         if terminated or truncated:
             break
     if hasattr(policy, "episode_end"):      # a watch (diagnostics.ReleaseWatch) that reads the last step too
         policy.episode_end()
     marks = {"reached": reached[0], "closed on it": bool(closed_on), "lifted": lifted[0]}
     if len(targets) > 1:
-        marks |= {"placed": placed, "reached 2nd": reached[1], "lifted 2nd": lifted[1]}
+        marks |= {"placed": placed, **second}
     marks["success"] = ok = bool(info["success"])
     if len(targets) > 1:
         last = np.array(hand)
@@ -447,7 +452,8 @@ def md_table(header, rows):
 def machine_line():
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
                platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
-    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} with {torch.get_num_threads()} threads, "
+    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} with {torch.get_num_threads()} "
+            f"thread{'s' * (torch.get_num_threads() != 1)}, "
             f"python {platform.python_version()}, {time.strftime('%Y-%m-%d')}")
 
 
@@ -695,27 +701,56 @@ def pipeline(args):
     captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
                          [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"],
                          max_steps=B.max_steps or None)
-    summary = write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, erank, role_acc, captions,
-                            reliance, grounding)
-    with open(f"{res_dir}/summary.md", "w") as f:
-        f.write(summary)
+    record = {"success": S, "latency": lat, "times": timer.times, "machine": machine_line(), "seed": args.seed,
+              "threads": args.threads, "budget": asdict(B), "stage_times": stage_times, "modes": modes,
+              "robust": [[p, q, r] for (p, q), r in robust.items()], "erank": erank, "role_acc": role_acc,
+              "captions": captions, "reliance": reliance, "grounding": grounding}
     with open(f"{res_dir}/summary.json", "w") as f:
-        json.dump({"success": S, "latency": lat, "times": timer.times}, f, indent=1, default=str)
+        json.dump(record, f, indent=1, default=plain)
+    write_results(root, args.update_readme)
     print(f"\nwrote {res_dir}/summary.md in {time.time() - timer.t0:.0f} s")
-    if args.update_readme:
-        update_readme(os.path.join(root, "README.md"), summary)   # the README beside results/, whose figures it links
     return S
 
 
-TARGETS = {"single": 0.9, "long": 0.7}   # the issue's targets for the LaRA policy
+def plain(x):
+    """json.dump's fallback for numpy numbers and arrays."""
+    return x.tolist() if hasattr(x, "tolist") else str(x)
 
 
-def write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, erank, role_acc, captions,
-                  reliance, grounding):
+def write_results(root, update=True):
+    """results/summary.md (and, with update, the results block of the README.md beside results/) from what the
+    pipeline saved in results/summary.json, the checkpoints under runs/ and the results/ablation_*.json that
+    --ablation wrote (`--pipeline --summary-only` runs this alone: after an ablation has finished, say). A quick
+    pipeline's summary never goes into the README."""
+    path = f"{root}/results/summary.json"
+    if not os.path.exists(path):
+        raise SystemExit(f"{path} not found: run python eval.py --pipeline --root {root} first")
+    with open(path) as f:
+        rec = json.load(f)
+    if "budget" not in rec:
+        raise SystemExit(f"{path} was written by an older pipeline that did not save what its summary needs: "
+                         "run python eval.py --pipeline again")
+    robust = {(p, q): r for p, q, r in rec["robust"]}
+    B = Budget(**rec["budget"])
+    summary = write_summary(rec, B, root, robust)
+    with open(f"{root}/results/summary.md", "w") as f:
+        f.write(summary)
+    if update and not B.quick:                                    # a quick run never touches the README
+        update_readme(os.path.join(root, "README.md"), summary)   # the README beside results/, whose figures it links
+    return summary
+
+
+TARGETS = {"single": 0.9, "long": 0.7, "holdout": 0.6}   # the issue's targets for the LaRA policy
+
+
+def write_summary(rec, B, root, robust):
+    """The markdown of results/summary.md from the pipeline's record (results/summary.json; robust with its
+    (policy, perturbation) keys)."""
+    S, modes, lat, stage_times, runs = rec["success"], rec["modes"], rec["latency"], rec["stage_times"], f"{root}/runs"
     cmd = "python eval.py --pipeline" + (" --quick" if B.quick else "")
     out = ["# LaRA-VLA-small: results", "",
-           f"Written by `{cmd}` on {machine_line()}; total {timer.times and sum(timer.times.values()) / 60:.1f} min."
-           f" Evaluation seeds from {data.EVAL_SEED_START + args.seed} (training seeds are below "
+           f"Written by `{cmd}` on {rec['machine']}; total {sum(rec['times'].values()) / 60:.1f} min."
+           f" Evaluation seeds from {data.EVAL_SEED_START + rec['seed']} (training seeds are below "
            f"{data.EVAL_SEED_START}); policies act with the first {EXEC_HORIZON} actions of each chunk of "
            f"{data.HORIZON}, the DiT integrating from noise of std {NOISE_SCALE} in {FLOW_STEPS} Euler step(s). "
            f"Budget: {asdict(B)}.", ""]
@@ -748,7 +783,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, eran
     two = [k for k, r in S.items() if "placed" in r["funnel"]]
     if two:
         out += ["With two targets: placed = the first lay released in the container; then the same marks for the "
-                "second.", "",
+                "second, counted once the first is placed.", "",
                 md_table(["suite", "placed the first", "reached the 2nd", "lifted the 2nd", "success"],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[3:])) for k in two]),
                 "", "Why they fail, failed episodes in which each happened at some step (`eval.rollout`): the second "
@@ -766,7 +801,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, eran
                      [(name, pct(modes[name]), f"{lat[name]['median_ms']:.1f}", f"{lat[name]['p90_ms']:.1f}",
                        f"{explicit / lat[name]['median_ms']:.1f}x faster" if lat[name]["median_ms"] < explicit
                        else "-") for name in modes]), "",
-            f"Latency: {B.latency_calls} calls per mode after one warm-up, batch 1, torch threads: {args.threads}, "
+            f"Latency: {B.latency_calls} calls per mode after one warm-up, batch 1, torch threads: {rec['threads']}, "
             "KV cache in every mode. Target: latent inference at least 10x faster than explicit CoT: "
             f"{'met' if explicit / lat['LaRA: latent thinking + DiT (Stage III)']['median_ms'] >= 10 else 'not met'}"
             f" ({100 * (1 - lat['LaRA: latent thinking + DiT (Stage III)']['median_ms'] / explicit):.0f}% less time;"
@@ -777,7 +812,7 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, eran
             "size); noise std on 0-255 as in the paper.", "",
             md_table(["method"] + qs, [(p, *(pct(robust[p, q]) for q in qs)) for p in
                                        dict.fromkeys(k[0] for k in robust)]), ""]
-    abl = ablation_tables(args.root)
+    abl = ablation_tables(root)
     out += ["## Ablation: forms of CoT supervision (the main run's budget)", "",
             f"Each variant trained by `python eval.py --ablation NAME`, not by the pipeline (here about an hour "
             f"each): Stage I {B.s1} steps, Stage II 3 x {B.s2} (latent text variants only), Stage III {B.s3} with "
@@ -793,32 +828,32 @@ def write_summary(args, B, timer, stage_times, runs, S, modes, lat, robust, eran
             "(`eval.image_reliance`, also printed at the end of every Stage I run):", "",
             md_table(["loss", "own images", "shuffled images", "shuffled / own"],
                      [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
-                      for k, v in reliance.items()]), "",
-            f"Grounding before anything has moved (`diagnostics.bbox_at_start`): on {grounding['target']['n']} evaluation "
+                      for k, v in rec['reliance'].items()]), "",
+            f"Grounding before anything has moved (`diagnostics.bbox_at_start`): on {rec['grounding']['target']['n']} evaluation "
             "seeds at t = 0, the BBox that the Stage I model writes in its CoT (explicit decoding) against `env.bbox` "
             "of the target, and its answers to \"where is the {target}\" and \"where is the {first distractor "
             "object}\" against those objects' boxes (a missing or malformed box counts as IoU 0). Target: mean IoU "
             "at least 0.5.", "",
             md_table(["what", "mean IoU", "IoU >= 0.5", "mean centre error (image widths)"],
                      [(w, f"{g['iou']:.2f}", f"{100 * g['hit']:.0f}%", f"{g['centre_err']:.3f}")
-                      for w, g in (("target, in the CoT", grounding["target"]),
-                                   ("target, asked", grounding["target_asked"]),
-                                   ("a distractor, asked", grounding["distractor"]))]), "",
+                      for w, g in (("target, in the CoT", rec["grounding"]["target"]),
+                                   ("target, asked", rec["grounding"]["target_asked"]),
+                                   ("a distractor, asked", rec["grounding"]["distractor"]))]), "",
             "![attention of the BBox positions](bbox_attention.png)", "",
             "Where the model looks while it writes the BBox: the attention of the positions that predict the four "
             "location words to the 4x4 image tokens, averaged over layers and heads (red), on the first evaluation "
             "seeds at t = 0; the true box in green, the decoded one in yellow.", ""]
     out += ["## Latent analysis", "",
             md_table(["img_next latents (Stage I, reduced budget)", "effective rank"],
-                     [(k, f"{v:.1f}") for k, v in erank.items()]), "",
+                     [(k, f"{v:.1f}") for k, v in rec['erank'].items()]), "",
             "![thinking latents](latents_pca.png)", "",
             "PCA of the three thinking latents of the main Stage III model on training samples: subtask (red), bbox "
             f"(green), reasoning (blue), instruction tokens' states (grey). Nearest-centroid accuracy of the role in "
-            f"the full space: {100 * role_acc:.1f}%.", "",
+            f"the full space: {100 * rec['role_acc']:.1f}%.", "",
             "## Rollouts", "", "![rollouts](rollouts.png)", "",
-            "Rows, top to bottom (every 6th frame):", ""] + [f"{i + 1}. {c}" for i, c in enumerate(captions)]
+            "Rows, top to bottom (every 6th frame):", ""] + [f"{i + 1}. {c}" for i, c in enumerate(rec['captions'])]
     out += ["", "## Wall time of each step of this run", "",
-            md_table(["step", "seconds"], [(k, f"{v:.0f}") for k, v in timer.times.items()]), ""]
+            md_table(["step", "seconds"], [(k, f"{v:.0f}") for k, v in rec['times'].items()]), ""]
     return "\n".join(out)
 
 
@@ -855,6 +890,9 @@ class Args:
     """folder that holds data/, runs/ and results/"""
     update_readme: bool = True
     """with --pipeline (not --quick): copy the summary into README.md between the results markers"""
+    summary_only: bool = False
+    """with --pipeline: write the summary (and the README's results) again from the results/summary.json of the last
+    pipeline under --root and the results/ablation_*.json there, without training or evaluating anything"""
     ckpt: str = "runs/stage3/ckpt.pt"
     """checkpoint to evaluate (any stage)"""
     mode: str = "auto"
@@ -969,9 +1007,15 @@ def main(argv=None):
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
                        "readout_loop": POLICY_ARGS, "placements": POLICY_ARGS}.get(command, ()))
+    if args.summary_only and not args.pipeline:
+        raise SystemExit("--summary-only writes the pipeline's summary again: use it with --pipeline")
     if args.pipeline:
         if args.quick:
             args = replace(args, update_readme=False)
+        if args.summary_only:
+            summary = write_results(args.root, args.update_readme)
+            print(summary)
+            return summary
         return pipeline(args)
     if args.latency:
         lat = latency(main_policies(f"{args.root}/runs", noise_scale=args.noise_scale, flow_steps=args.flow_steps),

@@ -218,6 +218,10 @@ def test_long_funnel_marks_the_second_target_apart():
     assert not ok and marks == {"reached": True, "closed on it": True, "lifted": True, "placed": True,
                                 "reached 2nd": False, "lifted 2nd": False, "success": False,
                                 **dict.fromkeys(ev.LONG_CAUSES, False), "idle hand": True}   # it stays where it is
+    # the second-named object first: reached and lifted, but before the first was placed, so no mark of the second's
+    ok, _, _, _, marks = ev.rollout(_SecondFirst(env), env, ev.data.EVAL_SEED_START)
+    assert not ok and marks["2nd first"] and marks["placed"], marks
+    assert not marks["reached 2nd"] and not marks["lifted 2nd"], marks
     env.close()
 
 
@@ -278,7 +282,7 @@ def test_long_failure_causes_are_told_apart():
     seed = ev.data.EVAL_SEED_START
     ok, _, _, _, marks = ev.rollout(_SecondFirst(env), env, seed)
     assert not ok, "both in the container, but not in the order the instruction names them"
-    assert marks["2nd first"] and marks["lifted 2nd"] and not marks["stacked"] and not marks["off table"], marks
+    assert marks["2nd first"] and not marks["stacked"] and not marks["off table"], marks
     low, high = 0.032, 0.09          # heights of a target's centre above the container: on its base, above another
     on_top = {0: lambda c: c + [0, 0, low], 1: lambda c: c + [0, 0, high]}
     _, _, _, _, marks = ev.rollout(_Teleports(env, on_top), env, seed)

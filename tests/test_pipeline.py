@@ -163,7 +163,11 @@ def test_perturbed_rollouts_see_perturbed_images():
 
 def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quick_root, tmp_path):
     """eval.py --ablation NAME (here at the quick budget): the variant's own flags (latent visual CoT: no CoT text,
-    img_next kept, no curriculum), evaluated on both suites, written to results/ and into the table."""
+    img_next kept, no curriculum), evaluated on both suites, written to results/ and into the table, and into the
+    pipeline's summary when `--pipeline --summary-only` writes it again (the same text until then)."""
+    summary = os.path.join(quick_root, "results", "summary.md")
+    before = open(summary).read()
+    assert ev.main(["--pipeline", "--summary-only", "--root", quick_root]) == before
     out = ev.main(["--ablation", "latent_visual_cot", "--quick", "--root", quick_root])
     runs = os.path.join(quick_root, "runs", "ablations_main", "latent_visual_cot")
     dcfg = ev.load_checkpoint(os.path.join(runs, "stage1", "ckpt.pt"), "stage1")["data_config"]
@@ -178,7 +182,11 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
     assert "| x | x | v | latent visual CoT | nocot | " in variants
     assert "| no CoT | not run: `python eval.py --ablation no_cot` |" in variants     # the variants not trained here
     assert "| train w/ CoT (LaRA), infer w/ CoT | not run | not run |" in at_inference
+    ev.main(["--pipeline", "--summary-only", "--root", quick_root])
+    assert "| x | x | v | latent visual CoT | nocot | " in open(summary).read()
     with pytest.raises(SystemExit, match="no results/ablation_.*json under"):
         ev.main(["--ablation-table", "--root", str(tmp_path)])
+    with pytest.raises(SystemExit, match="summary.json not found: run python eval.py --pipeline"):
+        ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)])
     with pytest.raises(SystemExit, match="use one of 'no CoT'"):
         ev.main(["--ablation", "latent everything", "--quick", "--root", quick_root])
