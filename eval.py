@@ -21,7 +21,7 @@ import os
 import platform
 import time
 import warnings
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -263,7 +263,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     was aimed well at the first try), 'lifted' (it rose LIFT_Z above its rest), 'success'. They say where the
     failures happen. With two targets (`long`) also 'placed' (the first one lay released in the container at some
     step) and 'reached 2nd' and 'lifted 2nd' (the same marks for the second target, counted only once the first is
-    placed, so that each mark is a step of the one before), in LONG_MARKS order, and then
+    placed), in LONG_MARKS order, and then
     the causes of failure (LONG_CAUSES), each true if the episode failed and it happened at some step: '2nd first'
     (the second target rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on
     the first: its centre STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area
@@ -558,7 +558,7 @@ def ema_stage1s(root, B, timer):
 
 def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2):
     """One variant of ABLATIONS trained as long as the main run (Budget's s1, s2 and s3; the quick budget with quick),
-    with the flags the pipeline's reduced-budget ablation gives it (Stage III with --box-fresh 0, as every variant),
+    with --box-fresh 0 in Stage III (no fresh scenes, so that every variant has the same Stage III),
     into runs/ablations_main/<slug>; then evaluated on `single` and `long` (Budget's eval_single and eval_long
     episodes, or `episodes` each) in the mode it was trained for and, unless that is nocot, without CoT at inference.
     Every stage trains with `threads` torch threads. Writes results/ablation_<slug>.json and returns what it
@@ -586,7 +586,7 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
                   ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()), flush=True)
     os.makedirs(f"{root}/results", exist_ok=True)
     with open(f"{root}/results/ablation_{slug(name)}.json", "w") as f:
-        json.dump(out, f, indent=1, default=str)
+        json.dump(out, f, indent=1, default=plain)
     return out
 
 
@@ -615,15 +615,17 @@ def ablation_tables(root):
         trained = next(k.split()[0] for k in res)          # the keys are "<mode> <suite>", the trained mode first
         second = "nocot" if trained != "nocot" else None    # a variant trained without CoT has no second pair
         cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
-        minutes = "+".join(f"{v / 60:.0f}" for v in found[name]["train_s"].values())
-        rows.append((*marks, name, trained, *cells, minutes, found[name]["machine"]))
+        b, t = found[name]["budget"], found[name]["train_s"]
+        steps = {"stage1": b["s1"], "stage2": f"3 x {b['s2']}", "stage3": b["s3"]}
+        training = " + ".join(f"{steps[st]} ({sec / 60:.0f})" for st, sec in t.items())
+        rows.append((*marks, name, trained, *cells, training, found[name]["machine"]))
 
     def cell(name, mode):
         res = found.get(name, {}).get("results", {})
         return [pct(res[f"{mode} {s}"]) if f"{mode} {s}" in res else "not run" for s in ("single", "long")]
     return (md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
-                      "single, no CoT at inference", "long, no CoT at inference", "training min (I+II+III)",
-                      "machine"], rows),
+                      "single, no CoT at inference", "long, no CoT at inference",
+                      "steps (minutes): I + II + III", "machine"], rows),
             md_table(["setting", "single", "long"],
                      [("train w/o CoT, infer w/o CoT", *cell("no CoT", "nocot")),
                       ("train w/ CoT (LaRA), infer w/o CoT", *cell(LARA_ABL, "nocot")),
@@ -655,7 +657,8 @@ def rollout_strip(policy, path, seeds, suites, every=6, max_frames=12, max_steps
 
 
 def pipeline(args):
-    """Data, the three stages, and every evaluation; writes results/summary.md (and the figures beside it)."""
+    """Data, the three stages, and every evaluation; writes results/summary.json (all that the summary is written
+    from), results/summary.md (and the figures beside it) and, unless quick, the README's results block."""
     B = QUICK_BUDGET if args.quick else Budget()
     root, timer = args.root, Timer()
     res_dir, runs = f"{root}/results", f"{root}/runs"
@@ -731,7 +734,7 @@ def write_results(root, update=True):
         raise SystemExit(f"{path} was written by an older pipeline that did not save what its summary needs: "
                          "run python eval.py --pipeline again")
     robust = {(p, q): r for p, q, r in rec["robust"]}
-    B = Budget(**rec["budget"])
+    B = Budget(**{f.name: rec["budget"][f.name] for f in fields(Budget) if f.name in rec["budget"]})
     summary = write_summary(rec, B, root, robust)
     with open(f"{root}/results/summary.md", "w") as f:
         f.write(summary)
@@ -814,11 +817,11 @@ def write_summary(rec, B, root, robust):
                                        dict.fromkeys(k[0] for k in robust)]), ""]
     abl = ablation_tables(root)
     out += ["## Ablation: forms of CoT supervision (the main run's budget)", "",
-            f"Each variant trained by `python eval.py --ablation NAME`, not by the pipeline (here about an hour "
-            f"each): Stage I {B.s1} steps, Stage II 3 x {B.s2} (latent text variants only), Stage III {B.s3} with "
+            "Each variant is trained by `python eval.py --ablation NAME`, not by the pipeline (about an hour each "
+            "here): the main run's steps, Stage II for the latent text variants only, and Stage III with "
             "`--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
             "the DiT. The pipeline tabulates the results/ablation_*.json that it finds under its root, each row "
-            f"with the machine that trained and evaluated it; success % [95% CI] (n), evaluation seeds from "
+            f"with the steps and the machine of its run; success % [95% CI] (n), evaluation seeds from "
             f"{data.EVAL_SEED_START}.", "", abl[0], "",
             "## CoT supervision vs inference-time reasoning (the same runs)", "", abl[1], ""]
     out += ["## Does the policy look at the image?", "",
@@ -965,7 +968,7 @@ class Args:
     --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
     inference; writes results/ablation_<slug>.json"""
     ablation_table: bool = False
-    """print the markdown table of the results/ablation_<slug>.json files under --root (written by --ablation)"""
+    """print the markdown tables of the results/ablation_<slug>.json files under --root (written by --ablation)"""
     bench_model: bool = False
     """time the model on this machine, untrained weights on real sequences of --bench-data: forward + backward of a
     Stage I and a Stage II (k = 3) batch of 32, the parts of one action chunk, one chunk per inference mode"""
