@@ -33,7 +33,7 @@ from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_r
                          latent_figure, oracle_boxes, oracle_world, place_gain_report, readout_after_first,
                          readout_at_start, readout_scores, release_scores, subtask_after_first, subtask_at_start,
                          write_png)
-from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
+from model import STAGES, ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
 
@@ -706,6 +706,7 @@ def pipeline(args):
                          max_steps=B.max_steps or None)
     record = {"success": S, "latency": lat, "times": timer.times, "machine": machine_line(), "seed": args.seed,
               "threads": args.threads, "budget": asdict(B), "stage_times": stage_times, "modes": modes,
+              "training": trained_stages(runs), "sampler": sampler(),
               "robust": [[p, q, r] for (p, q), r in robust.items()], "erank": erank, "role_acc": role_acc,
               "captions": captions, "reliance": reliance, "grounding": grounding}
     with open(f"{res_dir}/summary.json", "w") as f:
@@ -713,6 +714,18 @@ def pipeline(args):
     write_results(root, args.update_readme)
     print(f"\nwrote {res_dir}/summary.md in {time.time() - timer.t0:.0f} s")
     return S
+
+
+def trained_stages(runs):
+    """{stage: {"step", "metrics"}} of the main run's checkpoints, for the summary's training table."""
+    cks = {st: load_checkpoint(f"{runs}/{st}/ckpt.pt", st) for st in STAGES}
+    return {st: {"step": ck["step"], "metrics": ck["metrics"]} for st, ck in cks.items()}
+
+
+def sampler():
+    """How the evaluated policies act (the module's defaults), as the summary states it."""
+    return {"exec_horizon": EXEC_HORIZON, "horizon": data.HORIZON, "noise_scale": NOISE_SCALE,
+            "flow_steps": FLOW_STEPS}
 
 
 def plain(x):
@@ -724,7 +737,8 @@ def write_results(root, update=True):
     """results/summary.md (and, with update, the results block of the README.md beside results/) from what the
     pipeline saved in results/summary.json, the checkpoints under runs/ and the results/ablation_*.json that
     --ablation wrote (`--pipeline --summary-only` runs this alone: after an ablation has finished, say). A quick
-    pipeline's summary never goes into the README."""
+    pipeline's summary never goes into the README. Reads results/ alone (and, for the one record saved before the
+    training table was, runs/ once)."""
     path = f"{root}/results/summary.json"
     if not os.path.exists(path):
         raise SystemExit(f"{path} not found: run python eval.py --pipeline --root {root} first")
@@ -733,6 +747,10 @@ def write_results(root, update=True):
     if "budget" not in rec:
         raise SystemExit(f"{path} was written by an older pipeline that did not save what its summary needs: "
                          "run python eval.py --pipeline again")
+    if "training" not in rec:        # a record of the first pipeline to save one: completed once, from runs/
+        rec |= {"training": trained_stages(f"{root}/runs"), "sampler": sampler()}
+        with open(path, "w") as f:
+            json.dump(rec, f, indent=1, default=plain)
     robust = {(p, q): r for p, q, r in rec["robust"]}
     B = Budget(**{f.name: rec["budget"][f.name] for f in fields(Budget) if f.name in rec["budget"]})
     summary = write_summary(rec, B, root, robust)
@@ -749,19 +767,18 @@ TARGETS = {"single": 0.9, "long": 0.7, "holdout": 0.6}   # the issue's targets f
 def write_summary(rec, B, root, robust):
     """The markdown of results/summary.md from the pipeline's record (results/summary.json; robust with its
     (policy, perturbation) keys)."""
-    S, modes, lat, stage_times, runs = rec["success"], rec["modes"], rec["latency"], rec["stage_times"], f"{root}/runs"
+    S, modes, lat, stage_times, how = rec["success"], rec["modes"], rec["latency"], rec["stage_times"], rec["sampler"]
     cmd = "python eval.py --pipeline" + (" --quick" if B.quick else "")
     out = ["# LaRA-VLA-small: results", "",
            f"Written by `{cmd}` on {rec['machine']}; total {sum(rec['times'].values()) / 60:.1f} min."
            f" Evaluation seeds from {data.EVAL_SEED_START + rec['seed']} (training seeds are below "
-           f"{data.EVAL_SEED_START}); policies act with the first {EXEC_HORIZON} actions of each chunk of "
-           f"{data.HORIZON}, the DiT integrating from noise of std {NOISE_SCALE} in {FLOW_STEPS} Euler step(s). "
+           f"{data.EVAL_SEED_START}); policies act with the first {how['exec_horizon']} actions of each chunk of "
+           f"{how['horizon']}, the DiT integrating from noise of std {how['noise_scale']} in {how['flow_steps']} "
+           "Euler step(s). "
            f"Budget: {asdict(B)}.", ""]
     rows = []
-    for st in ("stage1", "stage2", "stage3"):
-        ck = load_checkpoint(f"{runs}/{st}/ckpt.pt", st)
-        m = ck["metrics"]
-        losses = ", ".join(f"{k} {v:.3f}" for k, v in m.items() if k.startswith("L_"))
+    for st, ck in rec["training"].items():
+        losses = ", ".join(f"{k} {v:.3f}" for k, v in ck["metrics"].items() if k.startswith("L_"))
         rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", f"{stage_times[st]:.0f} s",
                      losses))
     out += ["## Training (main run, default configs)", "", md_table(["stage", "steps", "wall time", "final losses "

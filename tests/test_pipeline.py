@@ -1,6 +1,7 @@
 """End to end: the quick pipeline (data, Stages I-III, every evaluation) and the evaluation harness on its output."""
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -182,8 +183,10 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
     assert "| x | x | v | latent visual CoT | nocot | " in variants
     assert "| no CoT | not run: `python eval.py --ablation no_cot` |" in variants     # the variants not trained here
     assert "| train w/ CoT (LaRA), infer w/ CoT | not run | not run |" in at_inference
-    ev.main(["--pipeline", "--summary-only", "--root", quick_root])
-    assert "| x | x | v | latent visual CoT | nocot | " in open(summary).read()
+    after = ev.main(["--pipeline", "--summary-only", "--root", quick_root])
+    assert "| x | x | v | latent visual CoT | nocot | " in after and open(summary).read() == after
+    shutil.copytree(os.path.join(quick_root, "results"), tmp_path / "copy" / "results")   # results/ alone: no runs/
+    assert ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path / "copy")]) == after
     with pytest.raises(SystemExit, match="no results/ablation_.*json under"):
         ev.main(["--ablation-table", "--root", str(tmp_path)])
     with pytest.raises(SystemExit, match="summary.json not found: run python eval.py --pipeline"):
