@@ -502,14 +502,16 @@ class Timer:
 
 
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, s1dir=None,
-               train_s1=True):
+               train_s1=True, threads=None):
     """Stage I (into s1dir, default runs/stage1; train_s1=False reuses the one there), optionally Stage II, then
-    Stage III (flags3=None skips it). Returns {stage: seconds}."""
+    Stage III (flags3=None skips it), each with `threads` torch threads (None: the stage's default). Returns
+    {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
     train = f"{root}/data/single.npz,{root}/data/long.npz"
-    common = ["--quick"] * B.quick + ["--data", train] + ([] if batch is None else ["--batch-size", str(batch)])
+    common = ["--quick"] * B.quick + ["--data", train] + ([] if batch is None else ["--batch-size", str(batch)]) + \
+        ([] if threads is None else ["--threads", str(threads)])
     s1dir, out = s1dir or f"{runs}/stage1", {}
     t0 = time.time()
     if train_s1:
@@ -544,14 +546,14 @@ def slug(name):
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
-def ema_stage1s(root, B, timer):
+def ema_stage1s(root, B, timer, threads=None):
     """The two Stage I models of the effective-rank analysis, with and without the EMA target, at a reduced budget
     (B.erank_s1 steps, batch 16). Returns {label: checkpoint path}."""
     base, out = f"{root}/runs/erank", {}
     for label, sub, flags in (("with EMA (tau_v = 0.99)", "ema", []), ("without EMA (tau_v = 0)", "no_ema",
                                                                         ["--no-ema"])):
         timer.run(f"latent analysis: train Stage I {label}", train_main, root, B, f"{base}/{sub}", flags1=flags,
-                  flags3=None, s1=B.erank_s1, batch=16)
+                  flags3=None, s1=B.erank_s1, batch=16, threads=threads)
         out[label] = f"{base}/{sub}/stage1/ckpt.pt"
     return out
 
@@ -570,9 +572,8 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     B = QUICK_BUDGET if quick else Budget()
     f1, f2, _ = ABLATIONS[name]
     runs = f"{root}/runs/ablations_main/{slug(name)}"
-    th = ["--threads", str(threads)]
-    times = train_main(root, B, runs, flags1=f1 + th, flags2=None if f2 is None else f2 + th,
-                       flags3=["--box-fresh", "0"] + th, s1=B.s1, s2=B.s2, s3=B.s3)
+    times = train_main(root, B, runs, flags1=f1, flags2=f2, flags3=["--box-fresh", "0"], s1=B.s1, s2=B.s2, s3=B.s3,
+                       threads=threads)
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
@@ -669,7 +670,7 @@ def pipeline(args):
         timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n), "--out",
                                                  f"{root}/data/{suite}.npz"])
     stage_times = timer.run("train: stages I, II, III", train_main, root, B, runs, flags2=[], s1=B.s1, s2=B.s2,
-                            s3=B.s3)
+                            s3=B.s3, threads=args.threads)
     pols = main_policies(runs)
     lara = pols["LaRA: latent thinking + DiT (Stage III)"]
     evaluate = functools.partial(success_rate, seed_start=seed0, max_steps=B.max_steps or None)
@@ -692,7 +693,7 @@ def pipeline(args):
                 f"robustness: {pname}, {qname}", evaluate, p, "single", B.robust_eval, perturb=fn)
     train_path = f"{root}/data/single.npz,{root}/data/long.npz"
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
-             for name, ck in ema_stage1s(root, B, timer).items()}
+             for name, ck in ema_stage1s(root, B, timer, args.threads).items()}
     reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
     explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
     grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval,
@@ -994,7 +995,7 @@ class Args:
     seed: int = 0
     """offset of the evaluation seeds"""
     threads: int = 2
-    """torch CPU threads"""
+    """torch CPU threads (with --pipeline or --ablation also those of every stage it trains)"""
 
 
 # The policy's settings. Each command says which of them it reads; one set away from its default that the command

@@ -162,6 +162,29 @@ def test_perturbed_rollouts_see_perturbed_images():
     env.close()
 
 
+class _Stop(Exception):
+    pass
+
+
+def test_the_pipeline_trains_every_stage_with_its_thread_count(monkeypatch, tmp_path):
+    """--pipeline --threads N hands N to each stage script (their own default is 2)."""
+    import stage1_explicit
+    import stage2_curriculum
+    import stage3_flow
+    argvs = {}
+    for mod in (stage1_explicit, stage2_curriculum, stage3_flow):
+        monkeypatch.setattr(mod, "main", lambda argv, name=mod.__name__: argvs.__setitem__(name, argv))
+    ev.train_main(str(tmp_path), ev.QUICK_BUDGET, str(tmp_path / "runs"), flags2=[], s1=1, s2=1, s3=1, threads=1)
+    assert len(argvs) == 3 and all(a[a.index("--threads") + 1] == "1" for a in argvs.values()), argvs
+
+    def stop(*a, threads=None, **kw):
+        raise _Stop(threads)
+    monkeypatch.setattr(ev, "train_main", stop)
+    with pytest.raises(_Stop) as e:
+        ev.main(["--pipeline", "--quick", "--threads", "1", "--root", str(tmp_path)])
+    assert e.value.args == (1,)
+
+
 def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quick_root, tmp_path):
     """eval.py --ablation NAME (here at the quick budget): the variant's own flags (latent visual CoT: no CoT text,
     img_next kept, no curriculum), evaluated on both suites, written to results/ and into the table, and into the
