@@ -736,22 +736,18 @@ def plain(x):
 
 def write_results(root, update=True):
     """results/summary.md (and, with update, the results block of the README.md beside results/) from what the
-    pipeline saved in results/summary.json, the checkpoints under runs/ and the results/ablation_*.json that
-    --ablation wrote (`--pipeline --summary-only` runs this alone: after an ablation has finished, say). A quick
-    pipeline's summary never goes into the README. Reads results/ alone (and, for the one record saved before the
-    training table was, runs/ once)."""
+    pipeline saved in results/summary.json and the results/ablation_*.json that --ablation wrote: results/ alone
+    (`--pipeline --summary-only` runs this by itself: after an ablation has finished, say). A quick pipeline's summary
+    never goes into the README."""
     path = f"{root}/results/summary.json"
     if not os.path.exists(path):
         raise SystemExit(f"{path} not found: run python eval.py --pipeline --root {root} first")
     with open(path) as f:
         rec = json.load(f)
-    if "budget" not in rec:
-        raise SystemExit(f"{path} was written by an older pipeline that did not save what its summary needs: "
-                         "run python eval.py --pipeline again")
-    if "training" not in rec:        # a record of the first pipeline to save one: completed once, from runs/
-        rec |= {"training": trained_stages(f"{root}/runs"), "sampler": sampler()}
-        with open(path, "w") as f:
-            json.dump(rec, f, indent=1, default=plain)
+    missing = {"budget", "training", "sampler", "robust", "grounding"} - set(rec)
+    if missing:
+        raise SystemExit(f"{path} was written by an older pipeline, without {', '.join(sorted(missing))}: run python "
+                         "eval.py --pipeline again")
     robust = {(p, q): r for p, q, r in rec["robust"]}
     B = Budget(**{f.name: rec["budget"][f.name] for f in fields(Budget) if f.name in rec["budget"]})
     summary = write_summary(rec, B, root, robust)

@@ -214,5 +214,9 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
         ev.main(["--ablation-table", "--root", str(tmp_path)])
     with pytest.raises(SystemExit, match="summary.json not found: run python eval.py --pipeline"):
         ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)])
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "summary.json").write_text(json.dumps({"success": {}, "latency": {}, "times": {}}))
+    with pytest.raises(SystemExit, match="older pipeline, without budget, grounding, robust"):   # before this record
+        ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)])
     with pytest.raises(SystemExit, match="use one of 'no CoT'"):
         ev.main(["--ablation", "latent everything", "--quick", "--root", quick_root])
