@@ -33,7 +33,7 @@ from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_r
                          latent_figure, oracle_boxes, oracle_world, place_gain_report, readout_after_first,
                          readout_at_start, readout_scores, release_scores, subtask_after_first, subtask_at_start,
                          write_png)
-from model import STAGES, ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
+from model import N_THINK, STAGES, ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
 
@@ -501,34 +501,37 @@ class Timer:
         return out
 
 
-def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, s1dir=None,
-               train_s1=True, threads=None):
-    """Stage I (into s1dir, default runs/stage1; train_s1=False reuses the one there), optionally Stage II, then
-    Stage III (flags3=None skips it), each with `threads` torch threads (None: the stage's default). Returns
-    {stage: seconds}."""
+def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
+               keep=False):
+    """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
+    threads (None: the stage's default). keep: a stage whose checkpoint is there already, trained to its full step
+    count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
     train = f"{root}/data/single.npz,{root}/data/long.npz"
     common = ["--quick"] * B.quick + ["--data", train] + ([] if batch is None else ["--batch-size", str(batch)]) + \
         ([] if threads is None else ["--threads", str(threads)])
-    s1dir, out = s1dir or f"{runs}/stage1", {}
-    t0 = time.time()
-    if train_s1:
-        stage1_explicit.main([*common, "--out", s1dir, "--steps", str(s1), *flags1])
-    out["stage1"] = time.time() - t0
-    init, init_stage = f"{s1dir}/ckpt.pt", "stage1"
-    if flags2 is not None:
+    out = {}
+
+    def stage(name, main, steps, argv):
+        path = f"{runs}/{name}/ckpt.pt"
+        if keep and os.path.exists(path) and load_checkpoint(path, name, partial=True)["step"] == steps:
+            print(f"{name}: kept {path}, trained to its {steps} steps before", flush=True)
+            out[name] = None
+            return
         t0 = time.time()
-        stage2_curriculum.main([*common, "--init", init, "--out", f"{runs}/stage2", "--steps-per-substage", str(s2),
-                                *flags2])
-        out["stage2"] = time.time() - t0
+        main([*common, "--out", f"{runs}/{name}", *argv])
+        out[name] = time.time() - t0
+
+    stage("stage1", stage1_explicit.main, s1, ["--steps", str(s1), *flags1])
+    init, init_stage = f"{runs}/stage1/ckpt.pt", "stage1"
+    if flags2 is not None:
+        stage("stage2", stage2_curriculum.main, N_THINK * s2,
+              ["--init", init, "--steps-per-substage", str(s2), *flags2])
         init, init_stage = f"{runs}/stage2/ckpt.pt", "stage2"
     if flags3 is not None:
-        t0 = time.time()
-        stage3_flow.main([*common, "--init", init, "--init-stage", init_stage, "--out", f"{runs}/stage3",
-                          "--steps", str(s3), *flags3])
-        out["stage3"] = time.time() - t0
+        stage("stage3", stage3_flow.main, s3, ["--init", init, "--init-stage", init_stage, "--steps", str(s3), *flags3])
     return out
 
 
@@ -558,13 +561,13 @@ def ema_stage1s(root, B, timer, threads=None):
     return out
 
 
-def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2):
+def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2, keep=False):
     """One variant of ABLATIONS trained as long as the main run (Budget's s1, s2 and s3; the quick budget with quick),
     with --box-fresh 0 in Stage III (no fresh scenes, so that every variant has the same Stage III),
     into runs/ablations_main/<slug>; then evaluated on `single` and `long` (Budget's eval_single and eval_long
     episodes, or `episodes` each) in the mode it was trained for and, unless that is nocot, without CoT at inference.
-    Every stage trains with `threads` torch threads. Writes results/ablation_<slug>.json and returns what it
-    holds."""
+    Every stage trains with `threads` torch threads; with keep, a stage already trained there to its full step count
+    is kept (train_main). Writes results/ablation_<slug>.json and returns what it holds."""
     names = {slug(n): n for n in ABLATIONS}
     if slug(name) not in names:
         raise SystemExit(f"--ablation {name!r}: use one of " + ", ".join(repr(n) for n in ABLATIONS))
@@ -573,7 +576,7 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     f1, f2, _ = ABLATIONS[name]
     runs = f"{root}/runs/ablations_main/{slug(name)}"
     times = train_main(root, B, runs, flags1=f1, flags2=f2, flags3=["--box-fresh", "0"], s1=B.s1, s2=B.s2, s3=B.s3,
-                       threads=threads)
+                       threads=threads, keep=keep)
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
@@ -618,7 +621,8 @@ def ablation_tables(root):
         cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
         b, t = found[name]["budget"], found[name]["train_s"]
         steps = {"stage1": b["s1"], "stage2": f"3 x {b['s2']}", "stage3": b["s3"]}
-        training = " + ".join(f"{steps[st]} ({sec / 60:.0f})" for st, sec in t.items())
+        training = " + ".join(f"{steps[st]} ({'kept' if sec is None else f'{sec / 60:.0f}'})"
+                              for st, sec in t.items())
         rows.append((*marks, name, trained, *cells, training, found[name]["machine"]))
 
     def cell(name, mode):
@@ -626,7 +630,7 @@ def ablation_tables(root):
         return [pct(res[f"{mode} {s}"]) if f"{mode} {s}" in res else "not run" for s in ("single", "long")]
     return (md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
                       "single, no CoT at inference", "long, no CoT at inference",
-                      "steps (minutes): I + II + III", "machine"], rows),
+                      "steps (minutes; kept: trained by an earlier run): I + II + III", "machine"], rows),
             md_table(["setting", "single", "long"],
                      [("train w/o CoT, infer w/o CoT", *cell("no CoT", "nocot")),
                       ("train w/ CoT (LaRA), infer w/o CoT", *cell(LARA_ABL, "nocot")),
@@ -846,7 +850,8 @@ def write_summary(rec, B, root, robust):
             md_table(["loss", "own images", "shuffled images", "shuffled / own"],
                      [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
                       for k, v in rec['reliance'].items()]), "",
-            f"Grounding before anything has moved (`diagnostics.bbox_at_start`): on {rec['grounding']['target']['n']} evaluation "
+            "Grounding before anything has moved (`diagnostics.bbox_at_start`): on "
+            f"{rec['grounding']['target']['n']} evaluation "
             "seeds at t = 0, the BBox that the Stage I model writes in its CoT (explicit decoding) against `env.bbox` "
             "of the target, and its answers to \"where is the {target}\" and \"where is the {first distractor "
             "object}\" against those objects' boxes (a missing or malformed box counts as IoU 0). Target: mean IoU "
@@ -981,6 +986,9 @@ class Args:
     at the main run's budget on --root's data/ (--quick: the quick budget and its episodes), every stage with
     --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
     inference; writes results/ablation_<slug>.json"""
+    keep_stages: bool = False
+    """with --ablation: keep each stage already trained to its full step count under runs/ablations_main/<slug> (a
+    run cut short goes on from its last finished stage)"""
     ablation_table: bool = False
     """print the markdown tables of the results/ablation_<slug>.json files under --root (written by --ablation)"""
     bench_model: bool = False
@@ -1024,6 +1032,8 @@ def main(argv=None):
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
                        "readout_loop": POLICY_ARGS, "placements": POLICY_ARGS}.get(command, ()))
+    if args.keep_stages and not args.ablation:
+        raise SystemExit("--keep-stages keeps the finished stages of an --ablation run: use it with --ablation NAME")
     if args.summary_only and not args.pipeline:
         raise SystemExit("--summary-only writes the pipeline's summary again: use it with --pipeline")
     if args.pipeline:
@@ -1119,7 +1129,7 @@ def main(argv=None):
         return tables
     if args.ablation:
         return ablation_main_budget(args.root, args.ablation, args.quick, args.seed,
-                                    None if args.quick else args.episodes, args.threads)
+                                    None if args.quick else args.episodes, args.threads, args.keep_stages)
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:

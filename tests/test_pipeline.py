@@ -202,8 +202,11 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
                                                                "nocot long": ev.QUICK_BUDGET.eval_long}
     with open(os.path.join(quick_root, "results", "ablation_latent_visual_cot.json")) as f:
         assert json.load(f)["results"].keys() == out["results"].keys()
+    # again with --keep-stages: both stages are there, trained to their steps, so it only evaluates them again
+    again = ev.main(["--ablation", "latent_visual_cot", "--quick", "--root", quick_root, "--keep-stages"])
+    assert again["train_s"] == {"stage1": None, "stage3": None} and again["results"] == out["results"]
     variants, at_inference = ev.ablation_tables(quick_root)
-    assert "| x | x | v | latent visual CoT | nocot | " in variants
+    assert "| x | x | v | latent visual CoT | nocot | " in variants and f"{ev.QUICK_BUDGET.s1} (kept)" in variants
     assert "| no CoT | not run: `python eval.py --ablation no_cot` |" in variants     # the variants not trained here
     assert "| train w/ CoT (LaRA), infer w/ CoT | not run | not run |" in at_inference
     after = ev.main(["--pipeline", "--summary-only", "--root", quick_root])
