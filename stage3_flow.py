@@ -11,7 +11,8 @@ h is every hidden state of the Stage III sequence
 [image] [state] instruction " @ " <|start_of_thinking|> <|thinking|> x 3 <|end_of_thinking|> [img_next x 16],
 which has no action tokens, in training and at inference alike (the official code conditions on ground-truth action
 positions in training only). Padding is masked in the cross-attention. Two parameter groups: the VLM, and the DiT
-at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone.
+at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone. A variant that writes its CoT
+text at inference (the text-CoT ablation, --init-stage stage1) keeps L_cot on its sequences (--cot-loss).
 
     python stage3_flow.py                # loads runs/stage2/ckpt.pt, writes runs/stage3/ckpt.pt
     python stage3_flow.py --quick
@@ -25,7 +26,7 @@ import torch
 import data
 import sim
 from model import (PAD, ActionExpert, DiTConfig, build_model, count_params, flow_matching_loss, load_checkpoint,
-                   load_tokenizers)
+                   load_tokenizers, next_token_loss)
 from stage1_explicit import (Progress, Sampler, TrainArgs, build_dataset, cleanup, cot_mode, data_parts, make_optimizer,
                              parse_config, question_loss, rank, save_on_rank0, scenes_drawn, setup, to_device,
                              train_steps, world_size)
@@ -135,6 +136,11 @@ class Args(TrainArgs):
     memory_prompt: bool = False
     """the VLM's prompt says how many things the hand has let go (stage1_explicit.py --memory-prompt), from here on
     even for a VLM trained without it; on by itself for a VLM trained with it"""
+    cot_loss: bool = True
+    """in the explicit-CoT mode (the text-CoT ablation, whose policy writes its CoT at inference and acts on it),
+    L_cot on the same sequences and VLM pass joins the loss, so that the VLM goes on writing that CoT: with the flow
+    loss alone it forgot it, and decoded 100 tokens of "reach reach ..." (EXPERIMENTS.md, twenty-fourth round; not in
+    the paper, which does not say; the other modes write no text, and have no L_cot)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -274,6 +280,7 @@ def main(argv=None):
     if args.box_fresh and mode == "stage1":     # the ablation variants that write their CoT text
         print("stage3: --box-fresh off: a fresh scene has no CoT text, and this model writes one (explicit sequences)")
         args = replace(args, box_fresh=0)
+    keep_cot = args.cot_loss and mode == "stage1" and not args.freeze_vlm
     # no action tokens in any mode: the DiT attends to every hidden state, and a FAST chunk in them would hand it the
     # answer in training that inference (eval.generate) never has (the ablations' "stage1" and "nocot" modes had it);
     # memory_targets: a memory readout moves on as the count does
@@ -330,6 +337,8 @@ def main(argv=None):
         # k = 0: the images as they are; the box labels move with their image
         batch["image"], batch["boxes"] = data.random_shift(batch["image"], args.shift, boxes=batch["boxes"])
         cond, pad = dit_condition(model, batch)
+        cot = next_token_loss(model, cond[:n, model.cfg.n_vis + 1:], batch["tokens"][:n], batch["cot_mask"][:n]) \
+            if keep_cot else None                  # the CoT text, after the image and the state token
         terms, boxes, world, teach = {}, None, None, None
         for name, head, key in (("box", dit.boxes, "boxes"), ("world", dit.world, "world")):
             if head is None:                 # L_box, and L_world for a world readout: L1 against the sim's truth
@@ -360,6 +369,9 @@ def main(argv=None):
         readouts, terms = terms, {"L_act_con": loss, **terms}
         for l_read in readouts.values():
             loss = loss + args.w_box * l_read
+        if cot is not None:
+            terms["L_cot"] = cot
+            loss = loss + cot
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 

@@ -155,6 +155,27 @@ def test_stage3_from_a_stage1_model_never_shows_the_dit_the_action_tokens(sim_da
         assert last == [IMG_NEXT] * len(last)
 
 
+def test_stage3_of_a_text_cot_model_keeps_writing_its_cot(sim_dataset, stage1_run, tmp_path):
+    """The text-CoT ablation's policy writes its CoT at inference and acts on it, so its Stage III keeps L_cot on the
+    explicit sequences (--cot-loss, the default there). With the flow loss alone the VLM forgets how to write it: on an
+    AMD EPYC, 40 steps took L_cot from 0.20 to 5.13 without it, and to 0.21 with it."""
+    from stage1_explicit import image_reliance
+
+    def l_cot(ckpt):
+        return image_reliance(ckpt, sim_dataset, 64)["L_cot"]["own"]
+    before = l_cot(os.path.join(stage1_run, "ckpt.pt"))
+    after = {}
+    for flag in ("--cot-loss", "--no-cot-loss"):
+        out = str(tmp_path / flag)
+        stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage1_run, "ckpt.pt"), "--init-stage",
+                          "stage1", "--out", out, "--steps", "30", "--lr", "3e-3", "--batch-size", "16",
+                          "--dit-d-model", "64", "--dit-layers", "2", "--log-every", "10", flag])
+        after[flag] = l_cot(os.path.join(out, "ckpt.pt"))
+        assert ("L_cot" in metrics(out)[-1]) == (flag == "--cot-loss")
+    assert after["--cot-loss"] < 1.3 * before, f"L_cot {before:.3f} -> {after['--cot-loss']:.3f} with --cot-loss"
+    assert after["--no-cot-loss"] > 3 * before, f"L_cot {before:.3f} -> {after['--no-cot-loss']:.3f} without it"
+
+
 def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, stage2_run, tmp_path):
     init = os.path.join(stage2_run, "ckpt.pt")
     out = str(tmp_path / "top")
