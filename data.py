@@ -815,7 +815,8 @@ class SequenceDataset:
     mode "stage3":      [BOS] instr " @ " <sot> <thinking> x 3 <eot> [IMG_NEXT x16]   (the DiT acts: no action tokens)
     mode "nocot":       [BOS] instr " @ " " Action:" FAST [EOS]
     img_next (default: True, False for "nocot") puts the 16 <img_next> tokens in (nocot + img_next = the "latent
-    visual only" ablation); actions (default: False for "stage3" only) puts " Action:" FAST [EOS] in.
+    visual only" ablation); actions (default: False for "stage3" only) puts " Action:" FAST [EOS] in. Explicit CoT
+    text with neither (the text-CoT ablation's Stage III) ends with " Action:", the end of its CoT.
     future: the frame the img_next latents predict, "next" (t+1, as the paper) or "chunk_end" (t+H), clipped to the
     episode's last frame. episodes: the episode indices to use (default all). place_box: each sample's "boxes" are
     [current target, where it goes (place_bboxes)] instead of [current target, container].
@@ -884,6 +885,8 @@ class SequenceDataset:
         if self.actions:
             add(self.action_text, TEXT)
             add(self.fast_ids[t] + [tok.eos_id], ACT, is_act=True)
+        elif self.explicit and not self.img_next:
+            add(self.action_text, TEXT)   # the end of the CoT, where the explicit decoder stops (model.generate)
         if self.explicit and end_of_cot < len(ids):
             cot[end_of_cot] = True
         return {"prefix": self.prompt(t), "tokens": ids, "types": types, "cot_mask": cot,

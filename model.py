@@ -909,7 +909,8 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
              boxes=None, world=None, memory=None):
     """One policy query for a single observation (B = 1).
 
-    mode "explicit": decode the CoT text until the model emits <img_next>, then the action tokens (Stage I).
+    mode "explicit": decode the CoT text until the model emits <img_next> (" Action:" without img_next), then the
+                     action tokens (Stage I).
     mode "latent":   <|start_of_thinking|>, n_think latent passes, <|end_of_thinking|> (Stages II and III).
     mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
@@ -925,7 +926,9 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
         raise ValueError(f"n_think {n_think}: latent mode thinks at least once (mode 'nocot' thinks not at all)")
     nxt_ids = [tok.img_next_id] * model.cfg.n_img_next if img_next else []
     nxt_types = [IMG_NEXT] * len(nxt_ids)
-    if dit is None:                     # FAST decoding: " Action:" comes next, in the same pass
+    if dit is None or (mode == "explicit" and not img_next):
+        # FAST decoding: " Action:" comes next, in the same pass; and with a DiT it ends a CoT text that has no
+        # img_next after it (the text-CoT ablation's Stage III sequence: data.SequenceDataset)
         act_text = tok.encode(" Action:")
         nxt_ids, nxt_types = nxt_ids + act_text, nxt_types + [TEXT] * len(act_text)
     cot = []

@@ -176,6 +176,51 @@ def test_stage3_of_a_text_cot_model_keeps_writing_its_cot(sim_dataset, stage1_ru
     assert after["--no-cot-loss"] > 3 * before, f"L_cot {before:.3f} -> {after['--no-cot-loss']:.3f} without it"
 
 
+@pytest.mark.parametrize("img_next", [True, False])
+def test_explicit_decoding_for_a_dit_conditions_it_on_the_training_sequence(sim_dataset, stage1_run, monkeypatch,
+                                                                            img_next):
+    """A text-CoT model's DiT reads the states of the CoT it decodes: decoding that stops where the training sequence
+    ends the CoT (at <img_next>, or at " Action:" without img_next) and feeds what follows it conditions the DiT on the
+    very tokens of its Stage III training sequence. Here the decoder is handed the sample's own CoT (its logits are
+    rigged), and the end marker after it for as long as it asks; without img_next the decoder used to ignore that
+    marker and write on to max_cot, and its DiT was trained on sequences that had no end."""
+    import data
+    import model as M
+    ck = load_checkpoint(os.path.join(stage1_run, "ckpt.pt"), "stage1")
+    net, (tok, fast) = M.build_model(ck).eval(), M.load_tokenizers(ck)
+    ds = data.SequenceDataset(data.load_dataset(sim_dataset), tok, fast, mode="stage1", img_next=img_next,
+                              actions=False)
+    s = ds[3]
+    end = len(s["tokens"]) - (net.cfg.n_img_next if img_next else len(tok.encode(data.ACTION_TEXT)))
+    assert s["cot_mask"][end] and not any(s["cot_mask"][end + 1:])     # L_cot teaches the end of the CoT
+    script = iter(s["tokens"][:end + 1])
+    marker = s["tokens"][end]
+    fed = []
+    feed = M.Generator.feed
+
+    def rigged_logits(g):
+        out = torch.full((1, net.cfg.vocab_size), -1e9)
+        out[0, next(script, marker)] = 0.0
+        return out
+
+    def record_feed(g, ids, types, latent_first=False):
+        fed.extend(ids)
+        return feed(g, ids, types, latent_first)
+    monkeypatch.setattr(M.Generator, "logits", rigged_logits)
+    monkeypatch.setattr(M.Generator, "feed", record_feed)
+
+    class DiT:
+        def sample(self, noise, state, cond, pad, **kw):
+            self.cond = cond
+            return torch.zeros(1, 8, 4)
+    dit = DiT()
+    out = M.generate(net, tok, torch.tensor(s["image"][None]), torch.tensor(s["state"][None]), s["prefix"],
+                     "explicit", img_next=img_next, dit=dit)
+    assert out["cot_ids"] == s["tokens"][:end]
+    assert fed == s["tokens"]
+    assert dit.cond.shape[1] == net.cfg.n_vis + 1 + len(s["prefix"]) + len(s["tokens"])
+
+
 def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, stage2_run, tmp_path):
     init = os.path.join(stage2_run, "ckpt.pt")
     out = str(tmp_path / "top")
