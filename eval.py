@@ -839,8 +839,9 @@ def write_summary(rec, B, root, robust):
             "here): the main run's steps, Stage II for the latent text variants only, and Stage III with "
             "`--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
             "the DiT. The text-CoT variant, which writes its CoT at inference, keeps `L_cot` on its explicit "
-            "sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets the CoT), and those sequences end "
-            "its CoT with \" Action:\", where its decoder stops. The pipeline tabulates the results/ablation_*.json that it finds under its root, each row "
+            "sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets the CoT), and those "
+            "sequences end its CoT with \" Action:\", where its decoder stops. The pipeline tabulates the "
+            "results/ablation_*.json that it finds under its root, each row "
             f"with the steps and the machine of its run; success % [95% CI] (n), evaluation seeds from "
             f"{data.EVAL_SEED_START}.", "", abl[0], "",
             "## CoT supervision vs inference-time reasoning (the same runs)", "", abl[1], ""]
