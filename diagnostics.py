@@ -346,6 +346,70 @@ def oracle_world(env):
 READ_PHASES = ("reach 1st", "carry 1st", "reach 2nd", "carry 2nd")
 
 
+TRUE_COT_STEPS = 60      # steps the expert plays on from a copy of the world: the current segment's end in most frames
+
+
+def true_cot(env, shadow, seed=0, steps=TRUE_COT_STEPS):
+    """The CoT the data would give the current frame of `env`: the scripted expert takes over a copy of the world
+    (`shadow`, an env of the same suite, overwritten; sim.ScriptedExpert.resume) and plays on for `steps` steps, and
+    that continuation is annotated as a demonstration is (data.annotate); its first frame's three parts, as
+    data.part_texts writes them. Starting mid-episode needs three rules that a whole demonstration does not:
+    - the target is the one the expert takes over (the annotator names a grasp's target where the grasp begins);
+    - fingers that open with the target not in the hand (farther than sim.HOLD_DIST: a grasp that closed on air) are
+      the expert letting go of nothing before it reaches again, so that "release" is named a reach;
+    - with every target placed, the hand retreats.
+    Near a segment's end it can differ from the demonstrations' annotation, as the expert's resume reads the phase
+    off the world (a grasp that holds is lifted at once; a release under way is lifted and carried again)."""
+    shadow.copy_from(env)
+    expert, task = sim.ScriptedExpert(shadow, seed=seed), env.task
+    expert.resume()
+    k = expert.target_index
+    rec = {key: [] for key in ("states", "actions", "object_pos", "object_bboxes")}
+    for _ in range(steps):
+        rec["states"].append(np.append(shadow.ee_pos(), shadow.gripper_opening()))
+        rec["object_pos"].append([shadow.body_pos(n) for n in task.targets])
+        rec["object_bboxes"].append([shadow.bbox(n) for n in task.targets])
+        rec["actions"].append(expert.act())
+        shadow.move(rec["actions"][-1])
+    r = {key: np.asarray(v, np.float32) for key, v in rec.items()}
+    names, container = [task.names[n] for n in task.targets], task.names[task.container]
+    ann = data.annotate(r["states"], r["actions"], r["object_pos"], r["object_bboxes"], names, container)
+    kind = str(ann["segment"][0])
+    if kind == "release" and np.linalg.norm(env.body_pos(task.targets[k]) - env.ee_pos()) > sim.HOLD_DIST:
+        kind = "reach"
+    if all(env.in_container(n) and not env.held(n) for n in task.targets):
+        kind = "retreat"
+    return [f"Subtask: {data.subtask_text(kind, names[k], container)}.", " " + data.bbox_text(np.round(r["object_bboxes"][0, k], 4)),
+            " " + str(ann["cot_reasoning"][0])]
+
+
+SEGMENTS = ("reach", "grasp", "carry", "release", "retreat")
+
+
+def subtask_kind(cot):
+    """The segment a CoT's Subtask names ("reach", ..., or "none" if it names none)."""
+    text = cot.split("Subtask:", 1)[-1].strip()
+    return next((k for k in SEGMENTS if text.startswith(k)), "none")
+
+
+def cot_agreement_scores(log):
+    """[(true parts, decoded CoT)] of an explicit policy's queries (Policy.cot_log) -> the confusion of the Subtask's
+    segment (true -> decoded), the mean BBox IoU, and the share of queries whose Reasoning's global motion and gripper
+    state match the true ones."""
+    confusion = {t: dict.fromkeys(SEGMENTS + ("none",), 0) for t in SEGMENTS}
+    ious, motion, gripper = [], [], []
+    for true, decoded in log:
+        confusion[subtask_kind(true[0])][subtask_kind(decoded)] += 1
+        b, t = parse_bbox(decoded), parse_bbox(true[1])
+        ious.append(0.0 if b is None or t is None else iou(b, t))
+        said = decoded.split("Reasoning:", 1)[-1] if "Reasoning:" in decoded else ""
+        truth = true[2].split("Reasoning:", 1)[-1]
+        motion.append(said.split(",")[0].strip() == truth.split(",")[0].strip())
+        gripper.append(said.split(";")[-1].strip() == truth.split(";")[-1].strip())
+    return {"queries": len(log), "confusion": confusion, "bbox_iou": float(np.mean(ious)) if ious else 0.0,
+            "motion": float(np.mean(motion)) if log else 0.0, "gripper": float(np.mean(gripper)) if log else 0.0}
+
+
 class ReadoutWatch:
     """Wraps a driver (a policy, or ExpertPolicy) for eval.rollout and, every `every` steps, reads what the box and
     world readouts of `reader` (a --box-head Stage III eval.Policy) make of the observation, against the sim's truth

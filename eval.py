@@ -29,10 +29,10 @@ import torch
 import data
 import sim
 from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_reliance, attention_png, bbox_at_start,
-                         bbox_attention, bench_model, collect_latents, effective_rank, frame_strip,
-                         latent_figure, oracle_boxes, oracle_world, place_gain_report, readout_after_first,
-                         readout_at_start, readout_scores, release_scores, subtask_after_first, subtask_at_start,
-                         write_png)
+                         bbox_attention, bench_model, collect_latents, cot_agreement_scores, effective_rank,
+                         frame_strip, latent_figure, oracle_boxes, oracle_world, place_gain_report,
+                         readout_after_first, readout_at_start, readout_scores, release_scores, subtask_after_first,
+                         subtask_at_start, true_cot, write_png)
 from model import N_THINK, STAGES, ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -67,7 +67,7 @@ class Policy:
     Acts with the first `exec_horizon` actions of each chunk, then queries again (receding horizon)."""
 
     def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0, noise_scale=NOISE_SCALE,
-                 flow_steps=FLOW_STEPS, true_boxes=False, unstick=0.0, ensemble=0.0):
+                 flow_steps=FLOW_STEPS, true_boxes=False, unstick=0.0, ensemble=0.0, true_cot=0):
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         self.stage, self.dcfg = ck["stage"], ck["data_config"]
         self.model = build_model(ck).to(device).eval()
@@ -99,6 +99,13 @@ class Policy:
         if true_boxes and (self.dit is None or self.dit.boxes is None):
             raise ValueError("true_boxes replaces a box readout: this checkpoint has none (a Stage III --box-head one)")
         self.true_boxes = true_boxes
+        # true_cot (a diagnostic): an explicit policy's CoT begins with the first `true_cot` parts (1 Subtask, 2 and
+        # the BBox, 3 all) of the frame's true CoT (diagnostics.true_cot, which rollout() puts in obs["cot"]) and
+        # decodes the rest; cot_log, a list, collects the (true, decoded) pairs of an evaluation that only compares
+        if true_cot not in (0, 1, 2, 3) or (true_cot and self.mode != "explicit"):
+            raise ValueError(f"true_cot {true_cot}: the number of true CoT parts (0-3) that replace decoded ones, in "
+                             f"explicit mode (this policy's: {self.mode})")
+        self.true_cot, self.cot_log = true_cot, None
         self.unstick, self.last_state, self.ensemble = unstick, None, ensemble
         # a --memory DiT reads how often its hand has held something and let it go: counted in act() (or, for a
         # policy that only watches another act, by diagnostics.ReadoutWatch through remember())
@@ -151,9 +158,21 @@ class Policy:
                 noise_scale, flow_steps = 1.0, 4
             self.last_state = s
         memory = torch.tensor([self.memory_now], device=self.device) if self.reads_memory else None
-        return generate(self.model, self.tok, image, state, self.prompts[self.memory_now], self.mode, n_think=3, img_next=self.img_next,
-                        dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
-                        noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world, memory=memory)
+        cot_ids, max_cot = None, 100
+        if self.true_cot or self.cot_log is not None:
+            if "cot" not in obs:
+                raise ValueError("this policy reads the true CoT (true_cot, or a cot_log): evaluate it with "
+                                 "eval.rollout, which puts it in obs['cot']")
+            if self.true_cot:    # each part tokenised on its own, as data.SequenceDataset does
+                cot_ids = [i for part in obs["cot"][:self.true_cot] for i in self.tok.encode(part)]
+                max_cot = 0 if self.true_cot == 3 else max_cot - len(cot_ids)
+        out = generate(self.model, self.tok, image, state, self.prompts[self.memory_now], self.mode, n_think=3,
+                       img_next=self.img_next, dit=self.dit, action_shape=(self.dcfg["horizon"], 4),
+                       generator=self.gen, noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world,
+                       memory=memory, cot_ids=cot_ids, max_cot=max_cot)
+        if self.cot_log is not None:
+            self.cot_log.append((obs["cot"], out["cot"]))
+        return out
 
     def chunk(self, obs):
         """One query: the (H, 4) action chunk in env units, and the decoded CoT text ('' when latent)."""
@@ -286,6 +305,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     hand = collections.deque(maxlen=IDLE_STEPS)    # the end effector's last positions, for 'idle hand'
     causes = dict.fromkeys(LONG_CAUSES, False)
     rng, frames = np.random.default_rng(seed), []
+    reads_cot = getattr(policy, "true_cot", False) or getattr(policy, "cot_log", None) is not None
+    shadow = sim.PickPlaceEnv(env.suite) if reads_cot else None       # where the expert plays on (true_cot)
     for t in range(env.max_steps):
         if perturb is not None:
             obs = {**obs, "image": perturb(obs["image"], rng)}
@@ -297,6 +318,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             obs = {**obs, "boxes": oracle_boxes(env, place=policy.dit.cfg.place_box)}
             if policy.dit.world is not None:
                 obs["world"] = oracle_world(env)
+        if reads_cot and not policy.queue:      # a step where the policy queries its model
+            obs = {**obs, "cot": true_cot(env, shadow, seed + t)}
         action = policy.act(obs)
         if closed_on is None and action[3] > 0:
             closed_on = bool(np.linalg.norm(env.ee_pos() - env.body_pos(targets[0])) < GRASP_TOL)
@@ -321,6 +344,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
                 second["lifted 2nd"] |= bool(env.body_pos(targets[1])[2] > rest_z[1] + LIFT_Z)
         if terminated or truncated:
             break
+    if shadow is not None:
+        shadow.close()
     if hasattr(policy, "episode_end"):      # a watch (diagnostics.ReleaseWatch) that reads the last step too
         policy.episode_end()
     marks = {"reached": reached[0], "closed on it": bool(closed_on), "lifted": lifted[0]}
@@ -385,6 +410,15 @@ def readout_in_loop(ckpt, driver="policy", suite="long", episodes=50, seed_start
     watch.close()
     env.close()
     return {"scores": readout_scores(watch.records), "k": int(k), "n": episodes}
+
+
+def cot_in_loop(ckpt, suite="single", episodes=50, seed_start=None, split="train"):
+    """An explicit policy's decoded CoT along its own rollouts against the true CoT of each frame it queried on
+    (diagnostics.cot_agreement_scores), with its successes."""
+    policy = Policy(ckpt, mode="explicit")
+    policy.cot_log = []
+    r = success_rate(policy, suite, episodes, split=split, seed_start=seed_start)
+    return {**r, **cot_agreement_scores(policy.cot_log)}
 
 
 def collect_takeovers(ckpt, suite, episodes, out, seed=0):
@@ -948,6 +982,13 @@ class Args:
     true_boxes: bool = False
     """a diagnostic: a --box-head Stage III policy acts on the true boxes from the simulator instead of its readout's
     (what a perfect readout would give it)"""
+    true_cot: int = 0
+    """a diagnostic: an explicit-CoT policy's CoT begins with this many parts (1: the Subtask, 2: and the BBox, 3: all)
+    of each frame's true CoT (the annotation of the scripted expert playing on from a copy of the world,
+    diagnostics.true_cot), and it decodes the rest (0: off)"""
+    cot_loop: bool = False
+    """for an explicit-CoT --ckpt: its decoded CoT along its own rollouts (--episodes of --suite) against the true CoT
+    of each frame: which segment its Subtask names when the truth is each one, the BBox IoU, the Reasoning's parts"""
     failures: str = ""
     """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
     they fail, not only at the numbers; the episodes are replayed, the same ones: rollout reseeds a sampling
@@ -1007,7 +1048,7 @@ class Args:
 
 # The policy's settings. Each command says which of them it reads; one set away from its default that the command
 # does not read stops it, instead of being ignored.
-POLICY_ARGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble")
+POLICY_ARGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble", "true_cot")
 POLICY_FLAGS = POLICY_ARGS + ("perturb",)     # perturb acts on the observations, not in the Policy
 
 
@@ -1029,7 +1070,8 @@ def main(argv=None):
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
-                                "place_gain", "placements", "takeover", "bench_model", "ablation", "ablation_table")
+                                "place_gain", "placements", "takeover", "bench_model", "ablation", "ablation_table",
+                                "cot_loop")
                     if getattr(args, f)), None)
     if command is not None:
         refuse_unread(args, f"--{command.replace('_', '-')}",
@@ -1107,6 +1149,16 @@ def main(argv=None):
                 print(f"  {phase:9s} n {v['n']:5d}, target box off by > {FAR}: {100 * v['far']:3.0f}%; " +
                       ", ".join(f"{k} {s * m:.3f} ({s * p:.3f})" for k, (m, p), s in errs))
         return res
+    if args.cot_loop:
+        r = cot_in_loop(args.ckpt, args.suite, args.episodes, data.EVAL_SEED_START + args.seed, args.split)
+        print(f"{args.ckpt} (explicit) on {args.suite}/{args.split}: {pct(r)}; {r['queries']} queries, its decoded CoT "
+              f"against the true CoT of the frame:")
+        print("  Subtask, true segment -> the segment the decoded one names:")
+        for true, row in r["confusion"].items():
+            print(f"    {true:8s} " + ", ".join(f"{k} {v}" for k, v in row.items()))
+        print(f"  BBox: mean IoU {r['bbox_iou']:.3f}; Reasoning: its global motion right in {100 * r['motion']:.0f}%, "
+              f"its gripper state in {100 * r['gripper']:.0f}%")
+        return r
     if args.place_gain:
         path = next((p for p in args.data.split(",") if "long" in os.path.basename(p)), args.data)
         return place_gain_report(Policy(args.ckpt), path, label=args.ckpt)

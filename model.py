@@ -906,7 +906,7 @@ class Generator:
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_next=True, dit=None,
              max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
-             boxes=None, world=None, memory=None):
+             boxes=None, world=None, memory=None, cot_ids=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next> (" Action:" without img_next), then the
@@ -917,11 +917,16 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
     the DiT's cfg.flow_steps; `boxes` (1, 8) and `world` (1, 6), if given, replace a box-head or world-head DiT's
     readouts; `memory` (1,) the release count that a --memory DiT reads); otherwise from greedy FAST decoding.
+    cot_ids (explicit mode, a diagnostic): the CoT begins with these tokens, fed in one pass instead of decoded (parts
+    of the frame's true CoT, diagnostics.true_cot); decoding goes on from there for at most max_cot tokens (0: the
+    CoT is exactly cot_ids).
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
     "cot_ids": the CoT's token ids as generated}.
     """
     if mode not in ("explicit", "latent", "nocot"):
         raise ValueError(f"unknown mode {mode!r}: use 'explicit', 'latent' or 'nocot'")
+    if cot_ids is not None and (mode != "explicit" or not cot_ids):
+        raise ValueError("cot_ids replaces the decoded CoT: give a non-empty one, in explicit mode")
     if mode == "latent" and n_think < 1:
         raise ValueError(f"n_think {n_think}: latent mode thinks at least once (mode 'nocot' thinks not at all)")
     nxt_ids = [tok.img_next_id] * model.cfg.n_img_next if img_next else []
@@ -939,6 +944,9 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
     else:
         g = Generator(model, image, state, prompt_ids)
         stop = {tok.img_next_id} | ({nxt_ids[0]} if nxt_ids else set())
+        if cot_ids is not None:
+            cot = list(cot_ids)
+            g.feed(cot, [TEXT] * len(cot))
         for _ in range(max_cot if mode == "explicit" else 0):
             nxt = int(g.logits().argmax())
             if nxt in stop:

@@ -339,6 +339,13 @@ class PickPlaceEnv(gym.Env):
     def step(self, action):
         if self.task is None:
             raise RuntimeError("call reset() before step()")
+        self.move(action)
+        success = self._success()
+        return self._obs(), float(success), success, (not success) and self.t >= self.max_steps, self._info(success)
+
+    def move(self, action):
+        """The physics of one step, nothing rendered: what step() does before it looks (the diagnostics that play an
+        expert on from a copy of the world, diagnostics.true_cot)."""
         a, ee, old = self._check_action(action), self.ee_pos(), self.setpoint
         # integrate the setpoint, but never more than 3 cm ahead of the hand (no wind-up when pushing on the table)
         self.setpoint = np.clip(np.clip(old + a[:3] * MAX_DELTA, EE_LOW, EE_HIGH), ee - 0.03, ee + 0.03)
@@ -351,8 +358,16 @@ class PickPlaceEnv(gym.Env):
             mujoco.mj_step(self.model, self.data)
         self.t += 1
         self._note_placements()
-        success = self._success()
-        return self._obs(), float(success), success, (not success) and self.t >= self.max_steps, self._info(success)
+
+    def copy_from(self, other):
+        """This env becomes a copy of `other` as it is now (same suite): its task, the whole MuJoCo state and the
+        step's bookkeeping, so that moving this one leaves `other` as it was."""
+        if other.task is None or other.suite != self.suite:
+            raise ValueError("copy_from needs a reset env of the same suite")
+        self.task = other.task
+        mujoco.mj_copyData(self.data, self.model, other.data)
+        self.setpoint, self.finger_target, self.t = other.setpoint.copy(), float(other.finger_target), other.t
+        self.arrived, self.arrived_last, self.placed = dict(other.arrived), dict(other.arrived_last), set(other.placed)
 
     def _obs(self):
         state = np.append(self.ee_pos(), self.gripper_opening()).astype(np.float32)

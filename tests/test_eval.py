@@ -642,3 +642,77 @@ def test_first_episodes_counts_the_successes_of_those_seeds_alone():
     cut = ev.first_episodes(r, 5, start)
     assert (cut["k"], cut["n"], cut["failed"]) == (4, 5, [start + 1]) and cut["ci"] == ev.wilson(4, 5)
     assert ev.first_episodes(r, 10, start) is r
+
+
+def expert_frames_and_truths(suite, seed, every=2):
+    """An expert episode, its demonstration annotation, and true_cot on every `every`-th frame of it."""
+    import data
+    import sim
+    env, shadow = sim.PickPlaceEnv(suite, split="all"), sim.PickPlaceEnv(suite, split="all")
+    obs, _ = env.reset(seed=seed)
+    expert = sim.ScriptedExpert(env, seed=seed)
+    rec, truths = {k: [] for k in ("states", "actions", "object_pos", "object_bboxes")}, {}
+    for t in range(env.max_steps):
+        if t % every == 0:
+            truths[t] = dg.true_cot(env, shadow, seed + t)
+        rec["states"].append(obs["state"])
+        rec["object_pos"].append([env.body_pos(n) for n in env.task.targets])
+        rec["object_bboxes"].append([env.bbox(n) for n in env.task.targets])
+        rec["actions"].append(expert.act(obs))
+        obs, _, terminated, truncated, info = env.step(rec["actions"][-1])
+        if terminated or truncated:
+            break
+    assert info["success"]
+    task, r = env.task, {k: np.asarray(v, np.float32) for k, v in rec.items()}
+    ann = data.annotate(r["states"], r["actions"], r["object_pos"], r["object_bboxes"],
+                        [task.names[n] for n in task.targets], task.names[task.container])
+    env.close(), shadow.close()
+    return ann, truths
+
+
+def test_true_cot_of_the_experts_own_frames_is_their_annotation():
+    """On the frames of a demonstration the true CoT (the expert playing on from a copy of the world, annotated) says
+    what the demonstration's annotation says: the same BBox of the same target, the same Subtask away from the ends of
+    a grasp or a release (where the expert's resume reads the phase off the world and may lift at once), and the
+    same gripper state in most frames."""
+    for suite, seed in (("single", 3), ("long", 5)):
+        ann, truths = expert_frames_and_truths(suite, seed)
+        box = np.mean([truths[t][1] == " " + ann["cot_bbox"][t] for t in truths])
+        sub = [truths[t][0] == ann["cot_subtask"][t] for t in truths]
+        steady = [ok for t, ok in zip(truths, sub) if ann["segment"][t] in ("reach", "carry")
+                  and ann["segment"][max(t - 4, 0)] == ann["segment"][min(t + 4, len(ann["segment"]) - 1)]]
+        grip = np.mean([truths[t][2].split(";")[-1] == ann["cot_reasoning"][t].split(";")[-1] for t in truths])
+        assert box >= 0.95, (suite, box)
+        assert np.mean(steady) >= 0.95 and len(steady) >= 5, (suite, steady)
+        assert np.mean(sub) >= 0.6 and grip >= 0.6, (suite, np.mean(sub), grip)
+        assert truths[0][0] == ann["cot_subtask"][0] and truths[0][2] == " " + ann["cot_reasoning"][0]
+
+
+def test_true_cot_names_a_grasp_that_closed_on_air_a_reach():
+    """Fingers closed far from every object open again before the expert reaches: the annotator alone would call
+    that opening a release of the target; the true CoT names it a reach toward the target, with its box."""
+    import sim
+    env, shadow = sim.PickPlaceEnv("single", split="all"), sim.PickPlaceEnv("single", split="all")
+    env.reset(seed=5)
+    for _ in range(6):
+        env.step(np.array([0, 0, 0, 1.0]))
+    target = env.task.targets[0]
+    assert env.gripper_opening() < 0.1 and np.linalg.norm(env.body_pos(target) - env.ee_pos()) > sim.HOLD_DIST
+    sub, box, reasoning = dg.true_cot(env, shadow, 5)
+    assert sub == f"Subtask: reach toward the {env.task.names[target]}.", sub
+    assert dg.parse_bbox(box) is not None and dg.iou(dg.parse_bbox(box), env.bbox(target)) > 0.7
+    assert reasoning.endswith("the gripper is opening."), reasoning
+    env.close(), shadow.close()
+
+
+def test_cot_agreement_scores_count_the_subtask_confusion_and_the_parts():
+    true = ["Subtask: reach toward the red cube.", " BBox: [<loc10><loc10><loc20><loc20>].",
+            " Reasoning: globally the gripper should progress left, locally it is moving left; the gripper is open."]
+    same = "".join(true)
+    carry = ("Subtask: carry the red cube toward the blue bowl. BBox: [<loc10><loc10><loc20><loc30>]. Reasoning: "
+             "globally the gripper should progress right, locally it is moving left; the gripper is closed.")
+    r = dg.cot_agreement_scores([(true, same), (true, carry), (true, "Subtask: ")])
+    assert r["queries"] == 3 and r["confusion"]["reach"] == {"reach": 1, "grasp": 0, "carry": 1, "release": 0,
+                                                             "retreat": 0, "none": 1}
+    assert np.isclose(r["bbox_iou"], (1 + 0.5) / 3) and np.isclose(r["motion"], 1 / 3)
+    assert np.isclose(r["gripper"], 1 / 3)

@@ -377,6 +377,28 @@ def test_resume_reads_the_phase_off_the_world(env, long_env):
     assert (fresh.target_index, fresh.phase) == (1, "reach"), "the placed first object is not picked again"
 
 
+def test_copy_from_gives_a_world_that_moves_alike_and_apart():
+    """copy_from copies the whole world: the copy and the original, moved alike, stay alike (positions, boxes,
+    success); moving the copy alone leaves the original where it was."""
+    a, b = sim.PickPlaceEnv("long", split="all"), sim.PickPlaceEnv("long", split="all")
+    a.reset(seed=4)
+    infos, expert = run_expert(a, 4, until="carry")           # an object in the hand, the fingers squeezing
+    b.copy_from(a)
+    for _ in range(12):
+        act = expert.act(None)
+        obs_a, *_ = a.step(act)
+        obs_b, *_ = b.step(act)
+        assert np.array_equal(obs_a["state"], obs_b["state"]) and np.array_equal(obs_a["image"], obs_b["image"])
+    assert all(np.array_equal(a.bbox(n), b.bbox(n)) for n in a.task.bodies)
+    here = a.ee_pos()
+    for _ in range(5):
+        b.move(np.array([1.0, 0, 0, -1.0]))
+    assert np.array_equal(a.ee_pos(), here) and not np.allclose(b.ee_pos(), here)
+    with pytest.raises(ValueError, match="same suite"):
+        sim.PickPlaceEnv("single").copy_from(a)
+    a.close(), b.close()
+
+
 # ---------------------------------------------------------------- holdout split and registration
 def test_holdout_split_semantics():
     combo = lambda task, name: (*task.names[name].split(), task.kind(task.container))

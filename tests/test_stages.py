@@ -219,6 +219,19 @@ def test_explicit_decoding_for_a_dit_conditions_it_on_the_training_sequence(sim_
     assert out["cot_ids"] == s["tokens"][:end]
     assert fed == s["tokens"]
     assert dit.cond.shape[1] == net.cfg.n_vis + 1 + len(s["prefix"]) + len(s["tokens"])
+    decoded, fed[:] = dit.cond, []       # the same CoT handed in (cot_ids, the true-CoT diagnostic): the same states
+    out = M.generate(net, tok, torch.tensor(s["image"][None]), torch.tensor(s["state"][None]), s["prefix"],
+                     "explicit", img_next=img_next, dit=dit, cot_ids=s["tokens"][:end], max_cot=0)
+    assert fed == s["tokens"] and out["cot_ids"] == s["tokens"][:end]
+    assert torch.allclose(dit.cond, decoded, atol=1e-5)
+    n1, fed[:] = s["role"].count(1), []      # the Subtask handed in, the rest decoded: the same sequence again
+    script = iter(s["tokens"][n1:end + 1])
+    out = M.generate(net, tok, torch.tensor(s["image"][None]), torch.tensor(s["state"][None]), s["prefix"],
+                     "explicit", img_next=img_next, dit=dit, cot_ids=s["tokens"][:n1])
+    assert 0 < n1 < end and fed == s["tokens"] and out["cot_ids"] == s["tokens"][:end]
+    with pytest.raises(ValueError, match="explicit mode"):
+        M.generate(net, tok, torch.tensor(s["image"][None]), torch.tensor(s["state"][None]), s["prefix"], "latent",
+                   dit=dit, cot_ids=s["tokens"][:end])
 
 
 def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, stage2_run, tmp_path):
