@@ -379,7 +379,8 @@ def true_cot(env, shadow, seed=0, steps=TRUE_COT_STEPS):
         kind = "reach"
     if all(env.in_container(n) and not env.held(n) for n in task.targets):
         kind = "retreat"
-    return [f"Subtask: {data.subtask_text(kind, names[k], container)}.", " " + data.bbox_text(np.round(r["object_bboxes"][0, k], 4)),
+    box = np.round(r["object_bboxes"][0, k], 4)
+    return [f"Subtask: {data.subtask_text(kind, names[k], container)}.", " " + data.bbox_text(box),
             " " + str(ann["cot_reasoning"][0])]
 
 
@@ -393,20 +394,25 @@ def subtask_kind(cot):
 
 
 def cot_agreement_scores(log):
-    """[(true parts, decoded CoT)] of an explicit policy's queries (Policy.cot_log) -> the confusion of the Subtask's
-    segment (true -> decoded), the mean BBox IoU, and the share of queries whose Reasoning's global motion and gripper
+    """[(true parts, decoded CoT, gripper opening)] of an explicit policy's queries (Policy.cot_log) -> the confusion
+    of the Subtask's segment (true -> decoded), that of the true reaches again by the hand (fingers open, or closed on
+    air: opening below 0.5), the mean BBox IoU, and the share of queries whose Reasoning's global motion and gripper
     state match the true ones."""
     confusion = {t: dict.fromkeys(SEGMENTS + ("none",), 0) for t in SEGMENTS}
+    by_hand = {h: dict.fromkeys(SEGMENTS + ("none",), 0) for h in ("fingers open", "fingers closed")}
     ious, motion, gripper = [], [], []
-    for true, decoded in log:
+    for true, decoded, opening in log:
         confusion[subtask_kind(true[0])][subtask_kind(decoded)] += 1
+        if subtask_kind(true[0]) == "reach":
+            by_hand["fingers open" if opening >= 0.5 else "fingers closed"][subtask_kind(decoded)] += 1
         b, t = parse_bbox(decoded), parse_bbox(true[1])
         ious.append(0.0 if b is None or t is None else iou(b, t))
         said = decoded.split("Reasoning:", 1)[-1] if "Reasoning:" in decoded else ""
         truth = true[2].split("Reasoning:", 1)[-1]
         motion.append(said.split(",")[0].strip() == truth.split(",")[0].strip())
         gripper.append(said.split(";")[-1].strip() == truth.split(";")[-1].strip())
-    return {"queries": len(log), "confusion": confusion, "bbox_iou": float(np.mean(ious)) if ious else 0.0,
+    return {"queries": len(log), "confusion": confusion, "reach_by_hand": by_hand,
+            "bbox_iou": float(np.mean(ious)) if ious else 0.0,
             "motion": float(np.mean(motion)) if log else 0.0, "gripper": float(np.mean(gripper)) if log else 0.0}
 
 

@@ -171,7 +171,7 @@ class Policy:
                        generator=self.gen, noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world,
                        memory=memory, cot_ids=cot_ids, max_cot=max_cot)
         if self.cot_log is not None:
-            self.cot_log.append((obs["cot"], out["cot"]))
+            self.cot_log.append((obs["cot"], out["cot"], float(obs["state"][3])))
         return out
 
     def chunk(self, obs):
@@ -1156,6 +1156,8 @@ def main(argv=None):
         print("  Subtask, true segment -> the segment the decoded one names:")
         for true, row in r["confusion"].items():
             print(f"    {true:8s} " + ", ".join(f"{k} {v}" for k, v in row.items()))
+        for hand, row in r["reach_by_hand"].items():
+            print(f"    reach, {hand:15s} " + ", ".join(f"{k} {v}" for k, v in row.items()))
         print(f"  BBox: mean IoU {r['bbox_iou']:.3f}; Reasoning: its global motion right in {100 * r['motion']:.0f}%, "
               f"its gripper state in {100 * r['gripper']:.0f}%")
         return r

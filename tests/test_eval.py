@@ -711,8 +711,11 @@ def test_cot_agreement_scores_count_the_subtask_confusion_and_the_parts():
     same = "".join(true)
     carry = ("Subtask: carry the red cube toward the blue bowl. BBox: [<loc10><loc10><loc20><loc30>]. Reasoning: "
              "globally the gripper should progress right, locally it is moving left; the gripper is closed.")
-    r = dg.cot_agreement_scores([(true, same), (true, carry), (true, "Subtask: ")])
+    r = dg.cot_agreement_scores([(true, same, 1.0), (true, carry, 0.2), (true, "Subtask: ", 0.9)])
     assert r["queries"] == 3 and r["confusion"]["reach"] == {"reach": 1, "grasp": 0, "carry": 1, "release": 0,
                                                              "retreat": 0, "none": 1}
+    closed = r["reach_by_hand"]["fingers closed"]
+    assert closed["carry"] == 1 and sum(closed.values()) == 1
+    assert r["reach_by_hand"]["fingers open"]["reach"] == 1 and r["reach_by_hand"]["fingers open"]["none"] == 1
     assert np.isclose(r["bbox_iou"], (1 + 0.5) / 3) and np.isclose(r["motion"], 1 / 3)
     assert np.isclose(r["gripper"], 1 / 3)
