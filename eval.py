@@ -536,16 +536,16 @@ class Timer:
 
 
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
-               keep=False):
+               keep=False, seed=0):
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
-    threads (None: the stage's default). keep: a stage whose checkpoint is there already, trained to its full step
-    count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
+    threads (None: the stage's default) and training seed `seed`. keep: a stage whose checkpoint is there already,
+    trained to its full step count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
     train = f"{root}/data/single.npz,{root}/data/long.npz"
     common = ["--quick"] * B.quick + ["--data", train] + ([] if batch is None else ["--batch-size", str(batch)]) + \
-        ([] if threads is None else ["--threads", str(threads)])
+        ([] if threads is None else ["--threads", str(threads)]) + (["--seed", str(seed)] if seed else [])
     out = {}
 
     def stage(name, main, steps, argv):
@@ -595,26 +595,29 @@ def ema_stage1s(root, B, timer, threads=None):
     return out
 
 
-def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2, keep=False):
+def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2, keep=False, train_seed=0):
     """One variant of ABLATIONS trained as long as the main run (Budget's s1, s2 and s3; the quick budget with quick),
     with --box-fresh 0 in Stage III (no fresh scenes, so that every variant has the same Stage III),
     into runs/ablations_main/<slug>; then evaluated on `single` and `long` (Budget's eval_single and eval_long
     episodes, or `episodes` each) in the mode it was trained for and, unless that is nocot, without CoT at inference.
     Every stage trains with `threads` torch threads; with keep, a stage already trained there to its full step count
-    is kept (train_main). Writes results/ablation_<slug>.json and returns what it holds."""
+    is kept (train_main). Writes results/ablation_<slug>.json and returns what it holds; with a train_seed other
+    than 0 (every stage's --seed), runs/ablations_main/<slug>__seed<k> and results/ablation_<slug>__seed<k>.json,
+    which the tables do not read (a second training seed of a variant, to see how far one run is from the next)."""
     names = {slug(n): n for n in ABLATIONS}
     if slug(name) not in names:
         raise SystemExit(f"--ablation {name!r}: use one of " + ", ".join(repr(n) for n in ABLATIONS))
     name = names[slug(name)]
     B = QUICK_BUDGET if quick else Budget()
     f1, f2, _ = ABLATIONS[name]
-    runs = f"{root}/runs/ablations_main/{slug(name)}"
+    tag = slug(name) + (f"__seed{train_seed}" if train_seed else "")
+    runs = f"{root}/runs/ablations_main/{tag}"
     times = train_main(root, B, runs, flags1=f1, flags2=f2, flags3=["--box-fresh", "0"], s1=B.s1, s2=B.s2, s3=B.s3,
-                       threads=threads, keep=keep)
+                       threads=threads, keep=keep, seed=train_seed)
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
-           "machine": machine_line(), "train_s": times, "results": {}}
+           "machine": machine_line(), "train_s": times, "train_seed": train_seed, "results": {}}
     trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
     for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
         pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode)
@@ -623,7 +626,7 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
             print(f"ablation {name!r} at the main budget, inference {mode}, {suite}: {pct(r)}; " +
                   ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()), flush=True)
     os.makedirs(f"{root}/results", exist_ok=True)
-    with open(f"{root}/results/ablation_{slug(name)}.json", "w") as f:
+    with open(f"{root}/results/ablation_{tag}.json", "w") as f:
         json.dump(out, f, indent=1, default=plain)
     return out
 
@@ -1030,6 +1033,9 @@ class Args:
     at the main run's budget on --root's data/ (--quick: the quick budget and its episodes), every stage with
     --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
     inference; writes results/ablation_<slug>.json"""
+    train_seed: int = 0
+    """with --ablation: the training seed of every stage (0, the default, is the one the tables read; another writes
+    runs/ablations_main/<slug>__seed<k> and results/ablation_<slug>__seed<k>.json beside it)"""
     keep_stages: bool = False
     """with --ablation: keep each stage already trained to its full step count under runs/ablations_main/<slug> (a
     run cut short goes on from its last finished stage)"""
@@ -1077,6 +1083,8 @@ def main(argv=None):
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
                        "readout_loop": POLICY_ARGS, "placements": POLICY_ARGS}.get(command, ()))
+    if args.train_seed and not args.ablation:
+        raise SystemExit("--train-seed is the training seed of an --ablation run: use it with --ablation NAME")
     if args.keep_stages and not args.ablation:
         raise SystemExit("--keep-stages keeps the finished stages of an --ablation run: use it with --ablation NAME")
     if args.summary_only and not args.pipeline:
@@ -1186,7 +1194,8 @@ def main(argv=None):
         return tables
     if args.ablation:
         return ablation_main_budget(args.root, args.ablation, args.quick, args.seed,
-                                    None if args.quick else args.episodes, args.threads, args.keep_stages)
+                                    None if args.quick else args.episodes, args.threads, args.keep_stages,
+                                    args.train_seed)
     if args.takeover:
         return collect_takeovers(args.ckpt, args.suite, args.episodes, args.takeover, args.seed)
     if args.bench_model:

@@ -223,3 +223,18 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
         ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)])
     with pytest.raises(SystemExit, match="use one of 'no CoT'"):
         ev.main(["--ablation", "latent everything", "--quick", "--root", quick_root])
+
+
+def test_a_second_training_seed_of_an_ablation_trains_beside_the_first(quick_root):
+    """--train-seed k: every stage of the variant trains with --seed k into runs/ablations_main/<slug>__seed<k>, and
+    its results go to a file of their own, which the tables (the seed-0 runs) do not read."""
+    before = ev.ablation_tables(quick_root)
+    out = ev.main(["--ablation", "no_cot", "--quick", "--root", quick_root, "--train-seed", "1"])
+    runs = os.path.join(quick_root, "runs", "ablations_main", "no_cot__seed1")
+    for stage in ("stage1", "stage3"):
+        assert ev.load_checkpoint(os.path.join(runs, stage, "ckpt.pt"), stage)["args"]["seed"] == 1
+    with open(os.path.join(quick_root, "results", "ablation_no_cot__seed1.json")) as f:
+        assert json.load(f)["train_seed"] == 1 == out["train_seed"]
+    assert ev.ablation_tables(quick_root) == before
+    with pytest.raises(SystemExit, match="--train-seed is the training seed of an --ablation run"):
+        ev.main(["--train-seed", "1"])
