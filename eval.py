@@ -7,8 +7,8 @@ than explicit CoT). Every number here is measured by a command of this file on e
 saw (data.EVAL_SEED_START and up). What the model uses, where it looks, its latents and the model benchmark are in
 diagnostics.py; this file runs them from its command line and in the pipeline.
 
-    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~60 min)
-    python eval.py --pipeline --quick      # the same end to end in about 2 minutes (what the smoke test runs)
+    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~90 min)
+    python eval.py --pipeline --quick      # the same end to end in about 20 seconds (what the smoke test runs)
     python eval.py --ckpt runs/stage3/ckpt.pt --suite single --episodes 100     # one success rate
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs
     python eval.py --bench-model           # training steps, the parts of one action chunk, every mode (untrained)
@@ -417,7 +417,7 @@ def cot_in_loop(ckpt, suite="single", episodes=50, seed_start=None, split="train
     (diagnostics.cot_agreement_scores), with its successes."""
     policy = Policy(ckpt, mode="explicit")
     policy.cot_log = []
-    r = success_rate(policy, suite, episodes, split=split, seed_start=seed_start)
+    r = success_rate(policy, suite, episodes, split=split, seed_start=seed_start, log_every=10)
     return {**r, **cot_agreement_scores(policy.cot_log)}
 
 
