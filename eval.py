@@ -19,6 +19,7 @@ import json
 import math
 import os
 import platform
+import re
 import time
 import warnings
 from dataclasses import asdict, dataclass, fields, replace
@@ -631,36 +632,50 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     return out
 
 
-def ablation_results(root):
+def ablation_results(root, seeds=False):
     """{name: what results/ablation_<slug>.json under root holds} for each variant of ABLATIONS that --ablation
-    has trained there."""
-    out = {}
+    has trained there; with seeds, {name: [those of its other training seeds (ablation_<slug>__seed<k>.json), by k]}."""
+    out, results = {}, f"{root}/results"
+    files = os.listdir(results) if os.path.isdir(results) else []
     for name in ABLATIONS:
-        path = f"{root}/results/ablation_{slug(name)}.json"
-        if os.path.exists(path):
-            with open(path) as f:
-                out[name] = json.load(f)
+        if seeds:
+            pattern = re.compile(rf"ablation_{slug(name)}__seed(\d+)\.json")
+            paths = [f for _, f in sorted((int(m[1]), m[0]) for m in map(pattern.fullmatch, files) if m)]
+        else:
+            paths = [f"ablation_{slug(name)}.json"] * (f"ablation_{slug(name)}.json" in files)
+        runs = []
+        for path in paths:
+            with open(f"{results}/{path}") as f:
+                runs.append(json.load(f))
+        if runs:
+            out[name] = runs if seeds else runs[0]
     return out
 
 
 def ablation_tables(root):
     """The CoT ablation of results/ablation_<slug>.json under root as two markdown tables: every variant in its
-    trained mode and without CoT at inference, and the paper's CoT-at-inference table. A variant without a file
-    reads "not run" and names the command that runs it."""
-    found, rows = ablation_results(root), []
-    for name, (_, _, marks) in ABLATIONS.items():
-        if name not in found:
-            rows.append((*marks, name, f"not run: `python eval.py --ablation {slug(name)}`", *["-"] * 6))
-            continue
-        res = found[name]["results"]
+    trained mode and without CoT at inference (a row more for each other training seed it was run with), and the
+    paper's CoT-at-inference table (the seed-0 runs). A variant without a file reads "not run" and names the command
+    that runs it."""
+    found, other_seeds, rows = ablation_results(root), ablation_results(root, seeds=True), []
+
+    def row(marks, label, run):
+        res = run["results"]
         trained = next(k.split()[0] for k in res)          # the keys are "<mode> <suite>", the trained mode first
         second = "nocot" if trained != "nocot" else None    # a variant trained without CoT has no second pair
         cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
-        b, t = found[name]["budget"], found[name]["train_s"]
+        b, t = run["budget"], run["train_s"]
         steps = {"stage1": b["s1"], "stage2": f"3 x {b['s2']}", "stage3": b["s3"]}
         training = " + ".join(f"{steps[st]} ({'kept' if sec is None else f'{sec / 60:.0f}'})"
                               for st, sec in t.items())
-        rows.append((*marks, name, trained, *cells, training, found[name]["machine"]))
+        return (*marks, label, trained, *cells, training, run["machine"])
+
+    for name, (_, _, marks) in ABLATIONS.items():
+        if name not in found:
+            rows.append((*marks, name, f"not run: `python eval.py --ablation {slug(name)}`", *["-"] * 6))
+        else:
+            rows.append(row(marks, name, found[name]))
+        rows += [row(marks, f"{name}, training seed {run['train_seed']}", run) for run in other_seeds.get(name, [])]
 
     def cell(name, mode):
         res = found.get(name, {}).get("results", {})
@@ -879,7 +894,8 @@ def write_summary(rec, B, root, robust):
             "sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets the CoT), and those "
             "sequences end its CoT with \" Action:\", where its decoder stops. The pipeline tabulates the "
             "results/ablation_*.json that it finds under its root, each row "
-            f"with the steps and the machine of its run; success % [95% CI] (n), evaluation seeds from "
+            "with the steps and the machine of its run (a variant trained again with another seed, `--ablation NAME "
+            "--train-seed k`, has a row for that run below its own); success % [95% CI] (n), evaluation seeds from "
             f"{data.EVAL_SEED_START}.", "", abl[0], "",
             "## CoT supervision vs inference-time reasoning (the same runs)", "", abl[1], ""]
     out += ["## Does the policy look at the image?", "",

@@ -227,7 +227,7 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
 
 def test_a_second_training_seed_of_an_ablation_trains_beside_the_first(quick_root):
     """--train-seed k: every stage of the variant trains with --seed k into runs/ablations_main/<slug>__seed<k>, and
-    its results go to a file of their own, which the tables (the seed-0 runs) do not read."""
+    its results go to a file of their own, which the first ablation table shows in a row below the variant's own."""
     before = ev.ablation_tables(quick_root)
     out = ev.main(["--ablation", "no_cot", "--quick", "--root", quick_root, "--train-seed", "1"])
     runs = os.path.join(quick_root, "runs", "ablations_main", "no_cot__seed1")
@@ -235,6 +235,10 @@ def test_a_second_training_seed_of_an_ablation_trains_beside_the_first(quick_roo
         assert ev.load_checkpoint(os.path.join(runs, stage, "ckpt.pt"), stage)["args"]["seed"] == 1
     with open(os.path.join(quick_root, "results", "ablation_no_cot__seed1.json")) as f:
         assert json.load(f)["train_seed"] == 1 == out["train_seed"]
-    assert ev.ablation_tables(quick_root) == before
+    variants, at_inference = ev.ablation_tables(quick_root)
+    assert at_inference == before[1]                                  # the paper's table: the seed-0 runs
+    extra = [line for line in variants.splitlines() if line not in before[0].splitlines()]
+    assert len(extra) == 1 and extra[0].startswith("| x | x | x | no CoT, training seed 1 | nocot | ")
+    assert variants.index("| no CoT | ") < variants.index(extra[0]) < variants.index("| v | x | x | text CoT")
     with pytest.raises(SystemExit, match="--train-seed is the training seed of an --ablation run"):
         ev.main(["--train-seed", "1"])
