@@ -4,13 +4,15 @@ eval.py asks whether the policy succeeds; this file asks why, and what it costs.
 what the model uses (README, "Choosing the grounding recipe"), so every measure here compares a model with itself:
 its loss with each input shuffled across the batch (`action_reliance`; `stage1_explicit.image_reliance` for the
 VLM's losses), its BBox at t = 0 before anything has moved (`bbox_at_start`), and the attention of the positions
-that write the BBox (`bbox_attention`). The latent analysis is the paper's figure "Effect of EMA on latent text token
+that write the BBox (`bbox_attention`); a CoT that the policy writes in closed loop is compared with the true CoT
+of each frame, the annotation of the expert playing on from a copy of the world (`true_cot`). The latent analysis is the paper's figure "Effect of EMA on latent text token
 distributions" (effective rank) and a PCA of the thinking latents by role. `bench_model` times the training steps
 and the parts of one action chunk on untrained weights. The commands are eval.py's:
 
     python eval.py --grounding --ckpt runs/stage1/ckpt.pt          # image reliance per loss, BBox IoU at t = 0
     python eval.py --action-reliance --ckpt runs/stage3/ckpt.pt --data data/val.npz
     python eval.py --bench-model                                   # training steps, parts of one chunk, every mode
+    python eval.py --cot-loop --ckpt <a text-CoT Stage III ckpt>   # its decoded CoT against the true one
 """
 import collections
 import os
