@@ -5,8 +5,9 @@ what the model uses (README, "Choosing the grounding recipe"), so every measure 
 its loss with each input shuffled across the batch (`action_reliance`; `stage1_explicit.image_reliance` for the
 VLM's losses), its BBox at t = 0 before anything has moved (`bbox_at_start`), and the attention of the positions
 that write the BBox (`bbox_attention`); a CoT that the policy writes in closed loop is compared with the true CoT
-of each frame, the annotation of the expert playing on from a copy of the world (`true_cot`). The latent analysis is the paper's figure "Effect of EMA on latent text token
-distributions" (effective rank) and a PCA of the thinking latents by role. `bench_model` times the training steps
+of each frame, the annotation of the expert playing on from a copy of the world (`true_cot`). The latent analysis
+is the paper's figure "Effect of EMA on latent text token distributions" (effective rank) and a PCA of the thinking
+latents by role. `bench_model` times the training steps
 and the parts of one action chunk on untrained weights. The commands are eval.py's:
 
     python eval.py --grounding --ckpt runs/stage1/ckpt.pt          # image reliance per loss, BBox IoU at t = 0
