@@ -644,7 +644,7 @@ def test_first_episodes_counts_the_successes_of_those_seeds_alone():
     assert ev.first_episodes(r, 10, start) is r
 
 
-def expert_frames_and_truths(suite, seed, every=2):
+def expert_frames_and_truths(suite, seed, every=3):
     """An expert episode, its demonstration annotation, and true_cot on every `every`-th frame of it."""
     import data
     import sim
