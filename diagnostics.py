@@ -7,8 +7,8 @@ VLM's losses), its BBox at t = 0 before anything has moved (`bbox_at_start`), an
 that write the BBox (`bbox_attention`); a CoT that the policy writes in closed loop is compared with the true CoT
 of each frame, the annotation of the expert playing on from a copy of the world (`true_cot`). The latent analysis
 is the paper's figure "Effect of EMA on latent text token distributions" (effective rank) and a PCA of the thinking
-latents by role. `bench_model` times the training steps
-and the parts of one action chunk on untrained weights. The commands are eval.py's:
+latents by role. `bench_model` times the training steps and the parts of one action chunk on untrained weights. The
+commands are eval.py's:
 
     python eval.py --grounding --ckpt runs/stage1/ckpt.pt          # image reliance per loss, BBox IoU at t = 0
     python eval.py --action-reliance --ckpt runs/stage3/ckpt.pt --data data/val.npz
@@ -405,18 +405,20 @@ def cot_agreement_scores(log):
     by_hand = {h: dict.fromkeys(SEGMENTS + ("none",), 0) for h in ("fingers open", "fingers closed")}
     ious, motion, gripper = [], [], []
     for true, decoded, opening in log:
-        confusion[subtask_kind(true[0])][subtask_kind(decoded)] += 1
-        if subtask_kind(true[0]) == "reach":
-            by_hand["fingers open" if opening >= 0.5 else "fingers closed"][subtask_kind(decoded)] += 1
+        kind, said_kind = subtask_kind(true[0]), subtask_kind(decoded)
+        confusion[kind][said_kind] += 1
+        if kind == "reach":
+            by_hand["fingers open" if opening >= 0.5 else "fingers closed"][said_kind] += 1
         b, t = parse_bbox(decoded), parse_bbox(true[1])
         ious.append(0.0 if b is None or t is None else iou(b, t))
         said = decoded.split("Reasoning:", 1)[-1] if "Reasoning:" in decoded else ""
         truth = true[2].split("Reasoning:", 1)[-1]
         motion.append(said.split(",")[0].strip() == truth.split(",")[0].strip())
         gripper.append(said.split(";")[-1].strip() == truth.split(";")[-1].strip())
-    return {"queries": len(log), "confusion": confusion, "reach_by_hand": by_hand,
-            "bbox_iou": float(np.mean(ious)) if ious else 0.0,
-            "motion": float(np.mean(motion)) if log else 0.0, "gripper": float(np.mean(gripper)) if log else 0.0}
+    def share(v):
+        return float(np.mean(v)) if v else 0.0
+    return {"queries": len(log), "confusion": confusion, "reach_by_hand": by_hand, "bbox_iou": share(ious),
+            "motion": share(motion), "gripper": share(gripper)}
 
 
 class ReadoutWatch:

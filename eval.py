@@ -102,7 +102,8 @@ class Policy:
         self.true_boxes = true_boxes
         # true_cot (a diagnostic): an explicit policy's CoT begins with the first `true_cot` parts (1 Subtask, 2 and
         # the BBox, 3 all) of the frame's true CoT (diagnostics.true_cot, which rollout() puts in obs["cot"]) and
-        # decodes the rest; cot_log, a list, collects the (true, decoded) pairs of an evaluation that only compares
+        # decodes the rest; cot_log, a list, collects (true parts, decoded CoT, gripper opening) per query of an
+        # evaluation that only compares (cot_in_loop)
         if true_cot not in (0, 1, 2, 3) or (true_cot and self.mode != "explicit"):
             raise ValueError(f"true_cot {true_cot}: the number of true CoT parts (0-3) that replace decoded ones, in "
                              f"explicit mode (this policy's: {self.mode})")
@@ -604,7 +605,8 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     Every stage trains with `threads` torch threads; with keep, a stage already trained there to its full step count
     is kept (train_main). Writes results/ablation_<slug>.json and returns what it holds; with a train_seed other
     than 0 (every stage's --seed), runs/ablations_main/<slug>__seed<k> and results/ablation_<slug>__seed<k>.json,
-    which the tables do not read (a second training seed of a variant, to see how far one run is from the next)."""
+    a row of its own in the first ablation table (a second training seed of a variant: how far one run is from the
+    next)."""
     names = {slug(n): n for n in ABLATIONS}
     if slug(name) not in names:
         raise SystemExit(f"--ablation {name!r}: use one of " + ", ".join(repr(n) for n in ABLATIONS))
@@ -1050,8 +1052,9 @@ class Args:
     --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
     inference; writes results/ablation_<slug>.json"""
     train_seed: int = 0
-    """with --ablation: the training seed of every stage (0, the default, is the one the tables read; another writes
-    runs/ablations_main/<slug>__seed<k> and results/ablation_<slug>__seed<k>.json beside it)"""
+    """with --ablation: the training seed of every stage (0, the default, is the variant's own row of the tables;
+    another writes runs/ablations_main/<slug>__seed<k> and results/ablation_<slug>__seed<k>.json beside it, a row
+    below that one)"""
     keep_stages: bool = False
     """with --ablation: keep each stage already trained to its full step count under runs/ablations_main/<slug> (a
     run cut short goes on from its last finished stage)"""
