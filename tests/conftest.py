@@ -3,7 +3,9 @@
 The suite runs on two pytest-xdist workers (pytest.ini: `-n 2 --dist loadgroup`). A test file whose tests share an
 expensive module fixture (a trained stage, the quick pipeline, the torchrun runs) is one xdist group, so that one
 worker trains it once. xdist hands out the biggest groups first (it orders its work by size), one to each worker;
-the short tests go to whichever worker is nearly done."""
+the short tests go to whichever worker is nearly done. In tests/test_stages.py only the tests that use its trained
+stages (the fixtures stage1_run and stage2_run) form the group; its other tests train their own short runs and go to
+either worker (pytest_collection_modifyitems below)."""
 import os
 
 import pytest
@@ -19,6 +21,16 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     _set_num_threads = torch.set_num_threads
     torch.set_num_threads = lambda n: _set_num_threads(max(1, min(int(n), _share)))
 torch.set_num_threads(2)
+
+
+TRAINED_STAGES = {"stage1_run", "stage2_run"}   # module fixtures of tests/test_stages.py: about 100 s of training
+
+
+def pytest_collection_modifyitems(items):
+    """a test that uses a trained stage goes to the worker that trains it, once (the xdist group "stages")"""
+    for item in items:
+        if TRAINED_STAGES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group("stages"))
 
 
 @pytest.fixture(scope="session")

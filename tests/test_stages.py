@@ -12,8 +12,6 @@ import stage2_curriculum
 import stage3_flow
 from model import load_checkpoint
 
-pytestmark = pytest.mark.xdist_group("stages")   # one worker runs its module fixtures, once
-
 SMALL = ["--d-model", "64", "--n-layer", "2", "--batch-size", "16", "--threads", "2"]
 
 
