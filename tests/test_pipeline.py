@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import eval as ev
+import pipeline as P
 
 pytestmark = pytest.mark.xdist_group("pipeline")   # one worker runs its module fixtures, once
 
@@ -174,12 +175,12 @@ def test_the_pipeline_trains_every_stage_with_its_thread_count(monkeypatch, tmp_
     argvs = {}
     for mod in (stage1_explicit, stage2_curriculum, stage3_flow):
         monkeypatch.setattr(mod, "main", lambda argv, name=mod.__name__: argvs.__setitem__(name, argv))
-    ev.train_main(str(tmp_path), ev.QUICK_BUDGET, str(tmp_path / "runs"), flags2=[], s1=1, s2=1, s3=1, threads=1)
+    P.train_main(str(tmp_path), P.QUICK_BUDGET, str(tmp_path / "runs"), flags2=[], s1=1, s2=1, s3=1, threads=1)
     assert len(argvs) == 3 and all(a[a.index("--threads") + 1] == "1" for a in argvs.values()), argvs
 
     def stop(*a, threads=None, **kw):
         raise _Stop(threads)
-    monkeypatch.setattr(ev, "train_main", stop)
+    monkeypatch.setattr(P, "train_main", stop)
     with pytest.raises(_Stop) as e:
         ev.main(["--pipeline", "--quick", "--threads", "1", "--root", str(tmp_path)])
     assert e.value.args == (1,)
@@ -197,16 +198,16 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
     dcfg = ev.load_checkpoint(os.path.join(runs, "stage1", "ckpt.pt"), "stage1")["data_config"]
     assert dcfg["cot"] == "none" and dcfg["img_next"]
     assert not os.path.exists(os.path.join(runs, "stage2"))                  # this variant has no curriculum
-    assert ev.load_checkpoint(os.path.join(runs, "stage3", "ckpt.pt"), "stage3")["step"] == ev.QUICK_BUDGET.s3
-    assert {k: r["n"] for k, r in out["results"].items()} == {"nocot single": ev.QUICK_BUDGET.eval_single,
-                                                               "nocot long": ev.QUICK_BUDGET.eval_long}
+    assert ev.load_checkpoint(os.path.join(runs, "stage3", "ckpt.pt"), "stage3")["step"] == P.QUICK_BUDGET.s3
+    assert {k: r["n"] for k, r in out["results"].items()} == {"nocot single": P.QUICK_BUDGET.eval_single,
+                                                               "nocot long": P.QUICK_BUDGET.eval_long}
     with open(os.path.join(quick_root, "results", "ablation_latent_visual_cot.json")) as f:
         assert json.load(f)["results"].keys() == out["results"].keys()
     # again with --keep-stages: both stages are there, trained to their steps, so it only evaluates them again
     again = ev.main(["--ablation", "latent_visual_cot", "--quick", "--root", quick_root, "--keep-stages"])
     assert again["train_s"] == {"stage1": None, "stage3": None} and again["results"] == out["results"]
-    variants, at_inference = ev.ablation_tables(quick_root)
-    assert "| x | x | v | latent visual CoT | nocot | " in variants and f"{ev.QUICK_BUDGET.s1} (kept)" in variants
+    variants, at_inference = P.ablation_tables(quick_root)
+    assert "| x | x | v | latent visual CoT | nocot | " in variants and f"{P.QUICK_BUDGET.s1} (kept)" in variants
     assert "| no CoT | not run: `python eval.py --ablation no_cot` |" in variants     # the variants not trained here
     assert "| train w/ CoT (LaRA), infer w/ CoT | not run | not run |" in at_inference
     after = ev.main(["--pipeline", "--summary-only", "--root", quick_root])
@@ -228,17 +229,48 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
 def test_a_second_training_seed_of_an_ablation_trains_beside_the_first(quick_root):
     """--train-seed k: every stage of the variant trains with --seed k into runs/ablations_main/<slug>__seed<k>, and
     its results go to a file of their own, which the first ablation table shows in a row below the variant's own."""
-    before = ev.ablation_tables(quick_root)
+    before = P.ablation_tables(quick_root)
     out = ev.main(["--ablation", "no_cot", "--quick", "--root", quick_root, "--train-seed", "1"])
     runs = os.path.join(quick_root, "runs", "ablations_main", "no_cot__seed1")
     for stage in ("stage1", "stage3"):
         assert ev.load_checkpoint(os.path.join(runs, stage, "ckpt.pt"), stage)["args"]["seed"] == 1
     with open(os.path.join(quick_root, "results", "ablation_no_cot__seed1.json")) as f:
         assert json.load(f)["train_seed"] == 1 == out["train_seed"]
-    variants, at_inference = ev.ablation_tables(quick_root)
+    variants, at_inference = P.ablation_tables(quick_root)
     assert at_inference == before[1]                                  # the paper's table: the seed-0 runs
     extra = [line for line in variants.splitlines() if line not in before[0].splitlines()]
     assert len(extra) == 1 and extra[0].startswith("| x | x | x | no CoT, training seed 1 | nocot | ")
     assert variants.index("| no CoT | ") < variants.index(extra[0]) < variants.index("| v | x | x | text CoT")
     with pytest.raises(SystemExit, match="--train-seed is the training seed of an --ablation run"):
         ev.main(["--train-seed", "1"])
+
+
+def test_the_modules_import_each_other_without_a_circle_and_model_imports_none():
+    """The imports at the top of each module of the project (not those inside a function, such as eval.main's import
+    of pipeline) form no circle, and model.py imports nothing of the project (issue 10: it once imported data.py,
+    which imports it)."""
+    import ast
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    ours = {f[:-3] for f in os.listdir(root) if f.endswith(".py")}
+    graph = {}
+    for mod in ours:
+        tree = ast.parse(open(os.path.join(root, mod + ".py")).read())
+        names = set()
+        for node in tree.body:                      # module level only
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module.split(".")[0])
+        graph[mod] = names & ours
+    assert graph["model"] == set()
+    assert "pipeline" in ours and "eval" in graph["pipeline"] and "pipeline" not in graph["eval"]
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in graph[todo.pop()] - seen:
+                seen.add(nxt)
+                todo.append(nxt)
+        return seen
+    circles = sorted(m for m in graph if m in reach(m))
+    assert not circles, {m: sorted(graph[m]) for m in circles}
