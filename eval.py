@@ -18,6 +18,7 @@ import collections
 import math
 import os
 import platform
+import sys
 import time
 import warnings
 from dataclasses import dataclass, replace
@@ -805,4 +806,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    # pipeline.py's `from eval import ...` then finds this module instead of loading eval.py a second time as "eval"
+    sys.modules.setdefault("eval", sys.modules["__main__"])
     main()
