@@ -107,18 +107,64 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
     return out
 
 
-ABLATIONS = {   # name: (Stage I flags, Stage II flags or None to skip the curriculum, the paper's table row)
-    "no CoT": (["--cot", "none", "--no-img-next"], None, ("x", "x", "x")),
-    "text CoT (explicit)": (["--no-img-next"], None, ("v", "x", "x")),
-    "latent text CoT": (["--no-img-next"], [], ("x", "v", "x")),
-    "latent visual CoT": (["--cot", "none"], None, ("x", "x", "v")),
-    "latent text + visual CoT (LaRA)": ([], [], ("x", "v", "v")),
-}
-LARA_ABL = "latent text + visual CoT (LaRA)"
-
-
-def slug(name):
-    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+def pipeline(args):
+    """Data, the three stages, and every evaluation; writes results/summary.json (all that the summary is written
+    from), results/summary.md (and the figures beside it) and, unless quick, the README's results block."""
+    B = QUICK_BUDGET if args.quick else Budget()
+    root, timer = args.root, Timer()
+    res_dir, runs = f"{root}/results", f"{root}/runs"
+    os.makedirs(res_dir, exist_ok=True)
+    torch.set_num_threads(args.threads)
+    seed0 = data.EVAL_SEED_START + args.seed
+    for suite, n in (("single", B.single_episodes), ("long", B.long_episodes)):
+        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n), "--out",
+                                                 f"{root}/data/{suite}.npz"])
+    stage_times = timer.run("train: stages I, II, III", train_main, root, B, runs, flags2=[], s1=B.s1, s2=B.s2,
+                            s3=B.s3, threads=args.threads)
+    pols = main_policies(runs)
+    lara = pols["LaRA: latent thinking + DiT (Stage III)"]
+    evaluate = functools.partial(success_rate, seed_start=seed0, max_steps=B.max_steps or None)
+    S = {"single": timer.run("eval: LaRA on single", evaluate, lara, "single", B.eval_single, log_every=25),
+         "long": timer.run("eval: LaRA on long", evaluate, lara, "long", B.eval_long, log_every=25),
+         "holdout": timer.run("eval: LaRA on held-out combinations", evaluate, lara, "single", B.eval_holdout,
+                              split="holdout")}
+    modes = {name: S["single"] if p is lara else timer.run(f"eval: {name}", evaluate, p, "single", B.eval_modes)
+             for name, p in pols.items()}
+    lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
+    # the main run's model with and without thinking
+    nocot = "no CoT at inference + DiT (Stage III)"
+    robust_pols = {"LaRA (main run)": (lara, first_episodes(S["single"], B.robust_eval, seed0)),
+                   "no CoT at inference + DiT (main run)": (pols[nocot], first_episodes(modes[nocot], B.robust_eval,
+                                                                                         seed0))}
+    robust = {}
+    for pname, (p, clean) in robust_pols.items():
+        for qname, fn in perturbations(64).items():
+            robust[pname, qname] = clean if qname == "clean" else timer.run(
+                f"robustness: {pname}, {qname}", evaluate, p, "single", B.robust_eval, perturb=fn)
+    train_path = f"{root}/data/single.npz,{root}/data/long.npz"
+    erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
+             for name, ck in ema_stage1s(root, B, timer, args.threads).items()}
+    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
+    explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
+    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval,
+                          seed_start=seed0)
+    timer.run("grounding: attention figure", lambda: attention_png(
+        f"{res_dir}/bbox_attention.png", bbox_attention(explicit, range(seed0, seed0 + 6))))
+    role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
+                         f"{res_dir}/latents_pca.png", 8 if B.quick else 200)
+    captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
+                         [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"],
+                         max_steps=B.max_steps or None)
+    record = {"success": S, "latency": lat, "times": timer.times, "machine": machine_line(), "seed": args.seed,
+              "threads": args.threads, "budget": asdict(B), "stage_times": stage_times, "modes": modes,
+              "training": trained_stages(runs), "sampler": sampler(),
+              "robust": [[p, q, r] for (p, q), r in robust.items()], "erank": erank, "role_acc": role_acc,
+              "captions": captions, "reliance": reliance, "grounding": grounding}
+    with open(f"{res_dir}/summary.json", "w") as f:
+        json.dump(record, f, indent=1, default=plain)
+    write_results(root, args.update_readme)
+    print(f"\nwrote {res_dir}/summary.md in {time.time() - timer.t0:.0f} s")
+    return S
 
 
 def ema_stage1s(root, B, timer, threads=None):
@@ -131,6 +177,42 @@ def ema_stage1s(root, B, timer, threads=None):
                   flags3=None, s1=B.erank_s1, batch=16, threads=threads)
         out[label] = f"{base}/{sub}/stage1/ckpt.pt"
     return out
+
+
+def trained_stages(runs):
+    """{stage: {"step", "metrics"}} of the main run's checkpoints, for the summary's training table."""
+    cks = {st: load_checkpoint(f"{runs}/{st}/ckpt.pt", st) for st in STAGES}
+    return {st: {"step": ck["step"], "metrics": ck["metrics"]} for st, ck in cks.items()}
+
+
+def sampler():
+    """How the evaluated policies act (the module's defaults), as the summary states it."""
+    return {"exec_horizon": EXEC_HORIZON, "horizon": data.HORIZON, "noise_scale": NOISE_SCALE,
+            "flow_steps": FLOW_STEPS}
+
+
+def plain(x):
+    """json.dump's fallback for numpy numbers and arrays."""
+    return x.tolist() if hasattr(x, "tolist") else str(x)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The CoT ablation at the main run's budget (python eval.py --ablation NAME), and its tables
+# ----------------------------------------------------------------------------------------------------------------
+ABLATIONS = {   # name: (Stage I flags, Stage II flags or None to skip the curriculum, the paper's table row)
+    "no CoT": (["--cot", "none", "--no-img-next"], None, ("x", "x", "x")),
+    "text CoT (explicit)": (["--no-img-next"], None, ("v", "x", "x")),
+    "latent text CoT": (["--no-img-next"], [], ("x", "v", "x")),
+    "latent visual CoT": (["--cot", "none"], None, ("x", "x", "v")),
+    "latent text + visual CoT (LaRA)": ([], [], ("x", "v", "v")),
+}
+
+
+LARA_ABL = "latent text + visual CoT (LaRA)"
+
+
+def slug(name):
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 
 def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads=2, keep=False, train_seed=0):
@@ -227,83 +309,9 @@ def ablation_tables(root):
                       ("train w/ CoT (LaRA), infer w/ CoT", *cell(LARA_ABL, "latent"))]))
 
 
-def pipeline(args):
-    """Data, the three stages, and every evaluation; writes results/summary.json (all that the summary is written
-    from), results/summary.md (and the figures beside it) and, unless quick, the README's results block."""
-    B = QUICK_BUDGET if args.quick else Budget()
-    root, timer = args.root, Timer()
-    res_dir, runs = f"{root}/results", f"{root}/runs"
-    os.makedirs(res_dir, exist_ok=True)
-    torch.set_num_threads(args.threads)
-    seed0 = data.EVAL_SEED_START + args.seed
-    for suite, n in (("single", B.single_episodes), ("long", B.long_episodes)):
-        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n), "--out",
-                                                 f"{root}/data/{suite}.npz"])
-    stage_times = timer.run("train: stages I, II, III", train_main, root, B, runs, flags2=[], s1=B.s1, s2=B.s2,
-                            s3=B.s3, threads=args.threads)
-    pols = main_policies(runs)
-    lara = pols["LaRA: latent thinking + DiT (Stage III)"]
-    evaluate = functools.partial(success_rate, seed_start=seed0, max_steps=B.max_steps or None)
-    S = {"single": timer.run("eval: LaRA on single", evaluate, lara, "single", B.eval_single, log_every=25),
-         "long": timer.run("eval: LaRA on long", evaluate, lara, "long", B.eval_long, log_every=25),
-         "holdout": timer.run("eval: LaRA on held-out combinations", evaluate, lara, "single", B.eval_holdout,
-                              split="holdout")}
-    modes = {name: S["single"] if p is lara else timer.run(f"eval: {name}", evaluate, p, "single", B.eval_modes)
-             for name, p in pols.items()}
-    lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
-    # the main run's model with and without thinking
-    nocot = "no CoT at inference + DiT (Stage III)"
-    robust_pols = {"LaRA (main run)": (lara, first_episodes(S["single"], B.robust_eval, seed0)),
-                   "no CoT at inference + DiT (main run)": (pols[nocot], first_episodes(modes[nocot], B.robust_eval,
-                                                                                         seed0))}
-    robust = {}
-    for pname, (p, clean) in robust_pols.items():
-        for qname, fn in perturbations(64).items():
-            robust[pname, qname] = clean if qname == "clean" else timer.run(
-                f"robustness: {pname}, {qname}", evaluate, p, "single", B.robust_eval, perturb=fn)
-    train_path = f"{root}/data/single.npz,{root}/data/long.npz"
-    erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
-             for name, ck in ema_stage1s(root, B, timer, args.threads).items()}
-    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
-    explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
-    grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval,
-                          seed_start=seed0)
-    timer.run("grounding: attention figure", lambda: attention_png(
-        f"{res_dir}/bbox_attention.png", bbox_attention(explicit, range(seed0, seed0 + 6))))
-    role_acc = timer.run("latent analysis", latent_figure, f"{runs}/stage3/ckpt.pt", train_path,
-                         f"{res_dir}/latents_pca.png", 8 if B.quick else 200)
-    captions = timer.run("rollout strip", rollout_strip, lara, f"{res_dir}/rollouts.png",
-                         [seed0, seed0 + 1, seed0 + 2, seed0], ["single", "single", "single", "long"],
-                         max_steps=B.max_steps or None)
-    record = {"success": S, "latency": lat, "times": timer.times, "machine": machine_line(), "seed": args.seed,
-              "threads": args.threads, "budget": asdict(B), "stage_times": stage_times, "modes": modes,
-              "training": trained_stages(runs), "sampler": sampler(),
-              "robust": [[p, q, r] for (p, q), r in robust.items()], "erank": erank, "role_acc": role_acc,
-              "captions": captions, "reliance": reliance, "grounding": grounding}
-    with open(f"{res_dir}/summary.json", "w") as f:
-        json.dump(record, f, indent=1, default=plain)
-    write_results(root, args.update_readme)
-    print(f"\nwrote {res_dir}/summary.md in {time.time() - timer.t0:.0f} s")
-    return S
-
-
-def trained_stages(runs):
-    """{stage: {"step", "metrics"}} of the main run's checkpoints, for the summary's training table."""
-    cks = {st: load_checkpoint(f"{runs}/{st}/ckpt.pt", st) for st in STAGES}
-    return {st: {"step": ck["step"], "metrics": ck["metrics"]} for st, ck in cks.items()}
-
-
-def sampler():
-    """How the evaluated policies act (the module's defaults), as the summary states it."""
-    return {"exec_horizon": EXEC_HORIZON, "horizon": data.HORIZON, "noise_scale": NOISE_SCALE,
-            "flow_steps": FLOW_STEPS}
-
-
-def plain(x):
-    """json.dump's fallback for numpy numbers and arrays."""
-    return x.tolist() if hasattr(x, "tolist") else str(x)
-
-
+# ----------------------------------------------------------------------------------------------------------------
+# The report: results/summary.md from results/summary.json, and the README's results block
+# ----------------------------------------------------------------------------------------------------------------
 def write_results(root, update=True):
     """results/summary.md (and, with update, the results block of the README.md beside results/) from what the
     pipeline saved in results/summary.json and the results/ablation_*.json that --ablation wrote: results/ alone
