@@ -627,7 +627,7 @@ class DiTConfig:
                                        # III's default), or VLM_STATE's z and opening (no x, y)
     n_future: int = 4            # learned "future tokens" as in GR00T N1.5
     flow_steps: int = 4          # Euler steps at inference, as the official code
-    tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (Beta(1.5, 1), as pi0 / GR00T)
+    tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (weighted to the noisy end, as pi0 / GR00T)
     box_head: bool = False       # read the target's and the container's boxes off the VLM states (BoxReadout) and
                                  # put them beside the state (stage3_flow.py --box-head; not in the paper)
     place_box: bool = False      # its second box is where the target goes, not the container (--place-box)
@@ -828,8 +828,8 @@ class ActionExpert(nn.Module):
 def sample_tau(n, dist, device=None):
     if dist == "uniform":
         return torch.rand(n, device=device)
-    if dist == "beta":
-        return torch.distributions.Beta(1.5, 1.0).sample((n,)).to(device)
+    if dist == "beta":   # s ~ Beta(1.5, 1) leans to 1, so tau = 1 - s leans to 0, the noise (GR00T: (0.999 - s) / 0.999)
+        return (1.0 - torch.distributions.Beta(1.5, 1.0).sample((n,))).to(device)
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 
 

@@ -66,9 +66,11 @@ class Args(TrainArgs):
     n_future: int = 4
     """learned future tokens in the DiT input (GR00T N1.5)"""
     flow_steps: int = 4
-    """Euler steps at inference (official code: 4)"""
+    """Euler steps per chunk that the checkpoint records (official code: 4); eval.py's policies take
+    eval.FLOW_STEPS (1) unless told --flow-steps"""
     tau_dist: str = "uniform"
-    """flow time distribution in training: 'uniform' (paper) or 'beta' (Beta(1.5, 1))"""
+    """flow time distribution in training: 'uniform' (paper) or 'beta' (1 - s with s ~ Beta(1.5, 1), as GR00T:
+    weighted to the noisy end, tau = 0)"""
     flow_samples: int = 1
     """(noise, tau) draws per sample and step: the DiT trains on each VLM condition this many times (the VLM
     pass, the dear part, runs once)"""

@@ -4,7 +4,8 @@ import torch
 import torch.nn.functional as F
 
 from model import (ACT, IMG, IMG_NEXT, PAD, STATE, TEXT, THINK, WORLD_UNIT, ActionExpert, DiTConfig, LaRAVLA,
-                   ModelConfig, euler_sample, flow_matching_loss, lara_attention_mask, vlm_losses, world_offsets)
+                   ModelConfig, euler_sample, flow_matching_loss, lara_attention_mask, sample_tau, vlm_losses,
+                   world_offsets)
 
 N_NEXT = 4
 
@@ -186,6 +187,20 @@ def test_dit_learns_a_toy_conditional_distribution():
     err_right = (samples - a).norm(dim=-1).mean()
     err_wrong = (samples - modes[1 - c][:, None]).norm(dim=-1).mean()
     assert err_right < 0.3 and err_right < 0.25 * err_wrong
+
+
+def test_beta_flow_times_lean_to_the_noisy_end_as_gr00t_draws_them():
+    """--tau-dist beta: 1 - s with s ~ Beta(1.5, 1) (GR00T's, but for its 0.999), a density 1.5 (1 - tau)^0.5 that is
+    highest at tau = 0, the pure noise a_tau = (1 - tau) eps + tau a starts from (the one step the policy takes is
+    there). Beta(1.5, 1) itself would lean to the clean end, the mirror image."""
+    torch.manual_seed(0)
+    tau = sample_tau(100000, "beta")
+    assert 0.0 <= tau.min() and tau.max() <= 1.0
+    assert tau.mean().item() == pytest.approx(0.4, abs=0.01)                 # 1 - 0.6, the mean of Beta(1.5, 1)
+    assert (tau < 0.1).float().mean().item() == pytest.approx(1 - 0.9 ** 1.5, abs=0.01)   # 14.6%; uniform: 10%
+    assert sample_tau(100000, "uniform").mean().item() == pytest.approx(0.5, abs=0.01)
+    with pytest.raises(ValueError, match="unknown tau distribution"):
+        sample_tau(4, "gamma")
 
 
 def test_flow_samples_pair_each_condition_with_its_own_actions():
