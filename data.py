@@ -758,23 +758,26 @@ def steer_chunks(chunks, to_goal, delta):
     return out
 
 
-def stage3_tail(tok, n_think=3):
-    """What follows the prompt in a Stage III sequence: <sot> <thinking> x n_think <eot> [IMG_NEXT x 16], as the
-    tokens / types / masks / roles of a sample (the same as SequenceDataset(mode="stage3") writes)."""
-    ids = [tok.start_think_id] + [tok.think_id] * n_think + [tok.end_think_id] + [tok.img_next_id] * N_IMG_NEXT
-    types = [TEXT] + [THINK] * n_think + [TEXT] + [IMG_NEXT] * N_IMG_NEXT
-    role = [0] + list(range(1, n_think + 1)) + [0] * (1 + N_IMG_NEXT)
+def stage3_tail(tok, n_think=3, img_next=True):
+    """What follows the prompt in a Stage III sequence: <sot> <thinking> x n_think <eot> [IMG_NEXT x 16] (without
+    img_next: no IMG_NEXT, as a --no-img-next chain has), as the tokens / types / masks / roles of a sample (the same
+    as SequenceDataset(mode="stage3", img_next) writes)."""
+    n_next = N_IMG_NEXT if img_next else 0
+    ids = [tok.start_think_id] + [tok.think_id] * n_think + [tok.end_think_id] + [tok.img_next_id] * n_next
+    types = [TEXT] + [THINK] * n_think + [TEXT] + [IMG_NEXT] * n_next
+    role = [0] + list(range(1, n_think + 1)) + [0] * (1 + n_next)
     return {"tokens": ids, "types": types, "cot_mask": [False] * len(ids), "act_mask": [False] * len(ids),
             "role": role}
 
 
 def fresh_tail(tok, mode, img_next=True):
     """What follows the prompt in a Stage III sequence of `mode` that has no CoT text to write: "stage3"'s latent
-    block (stage3_tail), or "nocot"'s 16 <img_next> tokens (img_next, the "latent visual CoT" ablation) or nothing
-    (the "no CoT" one), as SequenceDataset(mode, img_next, actions=False) writes it. A fresh scene has no expert, so
-    no CoT text: the explicit "stage1" sequences get none (ValueError)."""
+    block (stage3_tail, with its 16 <img_next> tokens or, without img_next, the "latent text CoT" ablation, none), or
+    "nocot"'s 16 <img_next> tokens (img_next, the "latent visual CoT" ablation) or nothing (the "no CoT" one), as
+    SequenceDataset(mode, img_next, actions=False) writes it. A fresh scene has no expert, so no CoT text: the
+    explicit "stage1" sequences get none (ValueError)."""
     if mode == "stage3":
-        return stage3_tail(tok)
+        return stage3_tail(tok, img_next=img_next)
     if mode != "nocot":
         raise ValueError(f"mode {mode!r}: a fresh scene has no CoT text to write; only 'stage3' and 'nocot' sequences")
     ids = [tok.img_next_id] * N_IMG_NEXT if img_next else []

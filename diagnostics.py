@@ -226,7 +226,7 @@ def read_boxes(policy, obs, instruction, memory=0):
     if policy.dit is None or policy.dit.boxes is None:
         raise SystemExit("the box readout needs a Stage III checkpoint trained with --box-head")
     prompt = data.prompt_ids(policy.tok, instruction, memory if policy.dcfg.get("memory_prompt") else 0)
-    s = {"prefix": prompt, **data.stage3_tail(policy.tok), "image": obs["image"],
+    s = {"prefix": prompt, **data.stage3_tail(policy.tok, img_next=policy.dcfg["img_next"]), "image": obs["image"],
          "image_next": obs["image"], "state": data.normalize_state(obs["state"]),
          "actions": np.zeros((data.HORIZON, 4), np.float32), "boxes": np.zeros((2, 4), np.float32)}
     return policy.dit.boxes(*dit_condition(policy.model, data.collate([s], policy.tok.pad_id)),

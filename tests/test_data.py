@@ -584,6 +584,10 @@ def test_task_samples_put_the_stage3_tail_after_each_fresh_scenes_task(single):
     tail = data.stage3_tail(tok)
     s = data.SequenceDataset(single, tok, fast, mode="stage3")[3]
     assert {k: s[k] for k in tail} == tail
+    for img_next in (True, False):     # a --no-img-next chain (the "latent text CoT" ablation) has no <img_next>
+        s = data.SequenceDataset(single, tok, fast, mode="stage3", img_next=img_next, actions=False)[3]
+        for t in (data.stage3_tail(tok, img_next=img_next), data.fresh_tail(tok, "stage3", img_next)):
+            assert {k: s[k] for k in t} == t
     b = data.collate(data.GroundingQuestions(tok, seed=0, task=True).task_samples(3, tail), tok.pad_id)
     envs = {s: sim.PickPlaceEnv(s, holdout=sim.HOLDOUT) for s in ("single", "long")}
     for row in range(3):
