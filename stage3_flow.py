@@ -341,7 +341,7 @@ def main(argv=None):
         cond, pad = dit_condition(model, batch)
         cot = next_token_loss(model, cond[:n, model.cfg.n_vis + 1:], batch["tokens"][:n], batch["cot_mask"][:n]) \
             if keep_cot else None                  # the CoT text, after the image and the state token
-        terms, boxes, world, teach = {}, None, None, None
+        terms, boxes, world, teach, own = {}, None, None, None, {}
         for name, head, key in (("box", dit.boxes, "boxes"), ("world", dit.world, "world")):
             if head is None:                 # L_box, and L_world for a world readout: L1 against the sim's truth
                 continue
@@ -350,6 +350,7 @@ def main(argv=None):
             if extra:
                 terms[f"L_{name}_fresh"] = torch.nn.functional.l1_loss(read[n:], true[n:])
             read, true = read[:n], true[:n]
+            own[key] = read.detach()      # what the DiT reads (the action loss does not train the readout)
             if args.box_teacher:          # some rows read the true values, a little off, instead of the readout's
                 noisy = (true + args.box_noise * torch.randn_like(true)).clamp(0, 1)
                 if teach is None:         # the same rows for both readouts
@@ -363,7 +364,10 @@ def main(argv=None):
             if rows.any():
                 boxes, world, demo["actions"] = shift_place(dit, fast, cam, cond, pad, demo, boxes, world, rows,
                                                             args.place_shift)
-        if args.cond_drop:               # these rows act without the VLM states: on the state and the readouts alone
+        if args.cond_drop:               # these rows act without the VLM states: on the state and the readouts alone,
+            # which read the states before they are zeroed (else the DiT would run its readouts on the zeros)
+            boxes = own.get("boxes") if boxes is None else boxes
+            world = own.get("world") if world is None else world
             drop = torch.rand(n, 1, 1, device=device) < args.cond_drop
             cond = cond.masked_fill(drop, 0.0)
         loss = flow_matching_loss(dit, demo["actions"], dit_state(demo, dit), cond, pad, samples=args.flow_samples,

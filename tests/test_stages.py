@@ -552,11 +552,14 @@ def test_stage3_place_shift_moves_the_place_input_and_relabels_the_chunk(sim_dat
 def test_stage3_cond_drop_hides_the_vlm_states_from_the_dit_on_its_share_of_rows(sim_dataset, stage2_run, tmp_path,
                                                                                  monkeypatch):
     """--cond-drop p: the DiT's flow loss sees the VLM states zeroed on a share p of the rows (all at 1, none at 0),
-    while the readouts still read them (L_box is trained either way)."""
-    seen, flow = [], stage3_flow.flow_matching_loss
+    while the readouts still read them (L_box is trained either way), with the box teacher or without it: the boxes
+    that the DiT reads are then its readout's of the states before they were zeroed, not of the zeros."""
+    seen, flow, read = [], stage3_flow.flow_matching_loss, []
 
     def record(dit, actions, state, cond, pad, **kw):
         seen.append(cond.detach().abs().sum((1, 2)))
+        if kw["boxes"] is not None:
+            read.append(torch.equal(kw["boxes"], dit.boxes(cond, pad, kw["memory"]).detach()))
         return flow(dit, actions, state, cond, pad, **kw)
     monkeypatch.setattr(stage3_flow, "flow_matching_loss", record)
     base = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "8", "--steps", "2",
@@ -566,6 +569,9 @@ def test_stage3_cond_drop_hides_the_vlm_states_from_the_dit_on_its_share_of_rows
         stage3_flow.main(base + ["--out", str(tmp_path / p), "--cond-drop", p])
         assert all(int((s == 0).sum()) == rows_zero for s in seen), (p, seen)
         assert all(r["L_box"] > 0 for r in metrics(str(tmp_path / p)))
+    read.clear()
+    stage3_flow.main(base + ["--out", str(tmp_path / "no_teacher"), "--cond-drop", "1", "--box-teacher", "0"])
+    assert read == [False, False]     # two steps, each with boxes given, and not those read off the zeroed states
 
 
 def test_stage3_grounding_questions_keep_the_vlm_answering(sim_dataset, stage2_run, tmp_path):
