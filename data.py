@@ -13,7 +13,8 @@ later", with the simulator's ground truth standing in for the paper's models:
     motion to the next step, as direction words, plus the gripper state.
 
 All of it is computed from the recorded trajectory (states, actions, object positions), never from the expert's
-internal phase, which is stored only so that the tests can check the segmentation against it.
+internal phase, which is stored so that the tests can check the segmentation against it. One option of Stage III
+reads the phase (steer_frames: which chunks --place-shift may relabel); the annotation never does.
 
 Directions (sim.py's frame, camera at -y looking toward +y): +y forward / -y backward (image up / down),
 +x right / -x left (image right / left), +z upper / -z lower.
@@ -69,8 +70,13 @@ def check_eval_seeds(seed_start):
 
 
 def regenerate_hint(path):
-    suite = "long" if "long" in os.path.basename(path) else "single"
-    return f"run python data.py --suite {suite} --out {path} to regenerate it"
+    """How to make the dataset file at path again, guessed from its name (the repo's commands name their files so)."""
+    name = os.path.basename(path)
+    suite = "long" if "long" in name else "single"
+    if "takeover" in name:      # recovery data: a trained policy drives, the expert finishes (eval.py --takeover)
+        return f"run python eval.py --takeover {path} --ckpt <the policy's ckpt.pt> --suite {suite} to regenerate it"
+    noise = " --dart-noise <the noise it had>" if "dart" in name else ""
+    return f"run python data.py --suite {suite}{noise} --out {path} to regenerate it"
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -559,7 +565,7 @@ class GroundingQuestions:
     """Batches of "where is the {thing} @ BBox: [...]." about every object and container of fresh scenes, the
     distractors included, with the gripper put at a random place first. The expert never heads for what these ask
     about, so nothing but the named thing's pixels can answer them: they break the gripper-follows-target
-    correlation of the demonstrations. Rendered on the fly (about 1 ms a scene), so no scene is seen twice.
+    correlation of the demonstrations. Rendered on the fly (about 8 ms a scene), so no scene is seen twice.
     With task=True the first sample of each scene is its task instead: "{instruction} @ Subtask: reach toward the
     {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
     itself, not only a question, is grounded where the gripper tells nothing."""

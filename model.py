@@ -624,9 +624,10 @@ class DiTConfig:
     action_dim: int = 4
     horizon: int = 8
     state_cols: tuple = (0, 1, 2, 3)   # columns of the normalised state the DiT reads: all 4 (GR00T style, Stage
-                                       # III's default), or VLM_STATE's z and opening (no x, y)
+                                       # III's default), or VLM_STATE's z and opening (no x, y; a --world-head DiT
+                                       # still reads the hand's x, y in its world offsets, target minus hand)
     n_future: int = 4            # learned "future tokens" as in GR00T N1.5
-    flow_steps: int = 4          # Euler steps at inference, as the official code
+    flow_steps: int = 4          # Euler steps at inference, as the official code (eval.Policy: eval.FLOW_STEPS)
     tau_dist: str = "uniform"    # "uniform" (paper) or "beta" (weighted to the noisy end, as pi0 / GR00T)
     box_head: bool = False       # read the target's and the container's boxes off the VLM states (BoxReadout) and
                                  # put them beside the state (stage3_flow.py --box-head; not in the paper)
@@ -659,7 +660,7 @@ class DiTBlock(nn.Module):
         self.ln2 = nn.LayerNorm(d, elementwise_affine=False)
         self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
-        self.ada = nn.Linear(d, 6 * d)   # shift, scale, gate for the attention and the MLP
+        self.ada = nn.Linear(d, 6 * d)   # scale, gate, shift for the attention, then for the MLP
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
@@ -912,7 +913,9 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
     mode "explicit": decode the CoT text until the model emits <img_next> (" Action:" without img_next), then the
                      action tokens (Stage I).
     mode "latent":   <|start_of_thinking|>, n_think latent passes, <|end_of_thinking|> (Stages II and III).
-    mode "nocot":    the prompt alone (no thinking and no img_next tokens), as the paper's ablation.
+    mode "nocot":    the prompt alone, no thinking (and, with img_next=False, no img_next tokens: eval.Policy passes
+                     that for a model trained with CoT, as the paper's ablation; a model trained without CoT text but
+                     with img_next, the "latent visual CoT" ablation, keeps its 16).
     With a `dit` the chunk comes from flow matching on all hidden states (noise from `generator`, its std
     noise_scale: 1 samples the learned distribution, 0 integrates from its centre; flow_steps Euler steps, default
     the DiT's cfg.flow_steps; `boxes` (1, 8) and `world` (1, 6), if given, replace a box-head or world-head DiT's

@@ -11,7 +11,7 @@ h is every hidden state of the Stage III sequence
 [image] [state] instruction " @ " <|start_of_thinking|> <|thinking|> x 3 <|end_of_thinking|> [img_next x 16],
 which has no action tokens, in training and at inference alike (the official code conditions on ground-truth action
 positions in training only). Padding is masked in the cross-attention. Two parameter groups: the VLM, and the DiT
-at 10x its learning rate (paper: 1e-5 / 1e-4); --freeze-vlm trains the DiT alone. A variant that writes its CoT
+at a higher learning rate (here 6e-4 and 2e-3; the paper: 1e-5 and 1e-4); --freeze-vlm trains the DiT alone. A variant that writes its CoT
 text at inference (the text-CoT ablation, --init-stage stage1) keeps L_cot on its sequences (--cot-loss).
 
     python stage3_flow.py                # loads runs/stage2/ckpt.pt, writes runs/stage3/ckpt.pt
@@ -92,7 +92,8 @@ class Args(TrainArgs):
     trained by L_box against the true boxes) and puts them beside the state, as --oracle-boxes does with the true
     ones (not in the paper; EXPERIMENTS.md, ninth and tenth rounds)"""
     w_box: float = 1.0
-    """weight of L_box, the L1 error of the box readout (with --box-head)"""
+    """weight of the readouts' losses: L_box, the L1 error of the box readout (with --box-head), and L_world (with
+    --world-head), each also on the fresh scenes (L_box_fresh, L_world_fresh)"""
     box_fresh: int = 4
     """with --box-head: this many fresh scenes per step (data.GroundingQuestions.task_samples, the gripper anywhere)
     also train the readout by L_box, in the same VLM pass, so that it learns where things are on more layouts than

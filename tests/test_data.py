@@ -438,8 +438,12 @@ def test_damaged_dataset_files_are_refused_with_what_to_do(damage, files, tmp_pa
 
 
 def test_missing_dataset_file_says_how_to_make_it(tmp_path):
-    with pytest.raises(FileNotFoundError, match="python data.py"):
+    with pytest.raises(FileNotFoundError, match=r"python data.py --suite single --out \S+nope.npz"):
         data.load_dataset(str(tmp_path / "nope.npz"))
+    with pytest.raises(FileNotFoundError, match=r"python data.py --suite long --dart-noise <the noise it had> --out"):
+        data.load_dataset(str(tmp_path / "dart_long.npz"))
+    with pytest.raises(FileNotFoundError, match=r"python eval.py --takeover \S+takeover_single.npz --ckpt"):
+        data.load_dataset(str(tmp_path / "takeover_single.npz"))    # recovery data is not the expert's alone
 
 
 def test_a_file_loaded_again_is_read_once_and_cannot_be_changed(sim_dataset, tmp_path):
