@@ -5,7 +5,8 @@ what the model uses (README, "Choosing the grounding recipe"), so every measure 
 its loss with each input shuffled across the batch (`action_reliance`; `stage1_explicit.image_reliance` for the
 VLM's losses), its BBox at t = 0 before anything has moved (`bbox_at_start`), and the attention of the positions
 that write the BBox (`bbox_attention`); a CoT that the policy writes in closed loop is compared with the true CoT
-of each frame, the annotation of the expert playing on from a copy of the world (`true_cot`). The latent analysis
+of each frame, the annotation of the expert playing on from a copy of the world (`true_cot`); and a layout that could
+tell the answer is checked against the saved results (`central_target`, `success_by_layout`). The latent analysis
 is the paper's figure "Effect of EMA on latent text token distributions" (effective rank) and a PCA of the thinking
 latents by role. `bench_model` times the training steps and the parts of one action chunk on untrained weights. The
 commands are eval.py's:
@@ -14,6 +15,7 @@ commands are eval.py's:
     python eval.py --action-reliance --ckpt runs/stage3/ckpt.pt --data data/val.npz
     python eval.py --bench-model                                   # training steps, parts of one chunk, every mode
     python eval.py --cot-loop --ckpt <a text-CoT Stage III ckpt>   # its decoded CoT against the true one
+    python eval.py --layout-bias                                   # is the target container the central one?
 """
 import collections
 import os
@@ -127,6 +129,35 @@ def place_gain_report(policy, dataset, label=""):
         print(f"  {k}: DiT {v['dit']:.3f} ({res['without'][k]['dit']:.3f} with the VLM states zeroed), expert "
               f"{v['expert']:.3f} (n = {v['n']})")
     return res
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Layout: does where things lie tell the answer? (sim.sample_task lays out the target container first)
+# ----------------------------------------------------------------------------------------------------------------
+def central_target(suite, seeds, split="train"):
+    """Per seed: is the target container nearer the table's centre than the other container? sim.sample_task places
+    the target container first, uniformly, and the other one where there is room left, which tends to be farther
+    out: a policy could pick the central container without reading the instruction. The same env and seeds as
+    eval.success_rate, so that this lines up with its episodes."""
+    env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
+    out = []
+    for seed in seeds:
+        env.reset(seed=int(seed))
+        t = env.task
+        other = next(n for n in t.distractors if n.startswith("cont"))
+        out.append(bool(np.hypot(*t.layout[t.container][:2]) < np.hypot(*t.layout[other][:2])))
+    env.close()
+    return np.array(out)
+
+
+def success_by_layout(result, central, seed_start=data.EVAL_SEED_START):
+    """An eval.success_rate result (its "failed" seeds, from seed_start on) split by `central` (one bool per seed of
+    its n episodes): {"central": (successes, episodes), "other": (successes, episodes)}."""
+    failed = set(result["failed"])
+    ok = np.array([seed_start + i not in failed for i in range(result["n"])])
+    central = np.asarray(central[:result["n"]], bool)
+    return {"central": (int(ok[central].sum()), int(central.sum())),
+            "other": (int(ok[~central].sum()), int((~central).sum()))}
 
 
 # ----------------------------------------------------------------------------------------------------------------

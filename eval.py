@@ -29,9 +29,9 @@ import torch
 import data
 import sim
 from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_reliance, bbox_at_start, bench_model,
-                         cot_agreement_scores, frame_strip, oracle_boxes, oracle_world, place_gain_report,
-                         readout_after_first, readout_at_start, readout_scores, release_scores, subtask_after_first,
-                         subtask_at_start, true_cot, write_png)
+                         central_target, cot_agreement_scores, frame_strip, oracle_boxes, oracle_world,
+                         place_gain_report, readout_after_first, readout_at_start, readout_scores, release_scores,
+                         subtask_after_first, subtask_at_start, success_by_layout, true_cot, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -421,6 +421,47 @@ def cot_in_loop(ckpt, suite="single", episodes=50, seed_start=None, split="train
     return {**r, **cot_agreement_scores(policy.cot_log)}
 
 
+def layout_bias(root, episodes, seed_start):
+    """eval.py --layout-bias: the share of layouts whose target container is the more central one (training and
+    evaluation seeds of each suite), and every saved result under root split by it (diagnostics.success_by_layout).
+    A policy that picked the central container would do worse on the other layouts."""
+    import glob
+    import json
+    central = {s: central_target(s, range(seed_start, seed_start + episodes)) for s in ("single", "long")}
+    for s in central:
+        train = central_target(s, range(episodes))
+        print(f"{s}: the target container is the more central one in {100 * train.mean():.0f}% of {episodes} "
+              f"training layouts and {100 * central[s].mean():.0f}% of {episodes} evaluation layouts (seeds from "
+              f"{seed_start}; half would carry no hint)")
+    runs = {}
+    if os.path.exists(f"{root}/results/summary.json"):
+        with open(f"{root}/results/summary.json") as f:
+            success = json.load(f)["success"]
+        runs["main run, latent"] = {s: success[s] for s in ("single", "long") if s in success}
+    for path in sorted(glob.glob(f"{root}/results/ablation_*.json")):
+        with open(path) as f:
+            res = json.load(f)["results"]
+        for key, r in res.items():             # "<mode> <suite>"
+            mode, suite = key.split()
+            runs.setdefault(f"{os.path.basename(path)[9:-5]}, {mode}", {})[suite] = r
+    out = {}
+    for name, by_suite in runs.items():
+        cells = []
+        for suite, r in by_suite.items():
+            if r["n"] > len(central[suite]) or min(r["failed"], default=seed_start) < seed_start:
+                continue                        # played other seeds than these
+            split = out.setdefault(name, {})[suite] = success_by_layout(r, central[suite], seed_start)
+            cells.append(f"{suite} " + ", ".join(f"{k} {a}/{b}" for k, (a, b) in split.items()))
+        if cells:
+            print(f"  {name}: " + "; ".join(cells))
+    for suite in ("single", "long"):           # all of them together (each policy counts once per layout it played)
+        tot = {k: np.sum([r[suite][k] for r in out.values() if suite in r], axis=0) for k in ("central", "other")}
+        if all(np.size(v) == 2 for v in tot.values()):
+            print(f"  all of them, {suite}: " + ", ".join(f"{k} {a}/{b} = {100 * a / max(b, 1):.0f}%"
+                                                         for k, (a, b) in tot.items()))
+    return out
+
+
 def collect_takeovers(ckpt, suite, episodes, out, seed=0):
     """Recovery data, DAgger-style: the policy of ckpt drives each training episode for a number of steps drawn from
     [0, 2/3 of the step limit), then the scripted expert takes over from the state the policy left (a missed grasp,
@@ -571,6 +612,10 @@ class Args:
     cot_loop: bool = False
     """for an explicit-CoT --ckpt: its decoded CoT along its own rollouts (--episodes of --suite) against the true CoT
     of each frame: which segment its Subtask names when the truth is each one, the BBox IoU, the Reasoning's parts"""
+    layout_bias: bool = False
+    """how often the target container is the more central of the two (sim.sample_task lays it out first), on
+    --episodes evaluation seeds and as many training seeds of each suite, and the success of each policy whose results
+    lie under --root (results/summary.json, results/ablation_*.json) on those layouts and on the others"""
     failures: str = ""
     """write every 4th frame of the first 6 failed episodes of the evaluation to this PNG, a row each (look at how
     they fail, not only at the numbers; the episodes are replayed, the same ones: rollout reseeds a sampling
@@ -608,8 +653,8 @@ class Args:
     data.TAKEOVER_SEED_START) for a random number of steps, then the scripted expert takes over and finishes; only
     the expert's part is recorded (train on it with stage3_flow.py --init-stage stage3)"""
     ablation: str = ""
-    """train this variant of the CoT ablation (a name of pipeline.ABLATIONS, or its slug: no_cot, latent_visual_cot, ...)
-    at the main run's budget on --root's data/ (--quick: the quick budget and its episodes), every stage with
+    """train this variant of the CoT ablation (a name of pipeline.ABLATIONS, or its slug: no_cot, latent_visual_cot,
+    ...) at the main run's budget on --root's data/ (--quick: the quick budget and its episodes), every stage with
     --threads, then evaluate it on single and long (--episodes each, 100 by default) with and without CoT at
     inference; writes results/ablation_<slug>.json"""
     train_seed: int = 0
@@ -657,7 +702,7 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     command = next((f for f in ("pipeline", "latency", "action_reliance", "grounding", "box_readout", "readout_loop",
                                 "place_gain", "placements", "takeover", "bench_model", "ablation", "ablation_table",
-                                "cot_loop")
+                                "cot_loop", "layout_bias")
                     if getattr(args, f)), None)
     if command is not None:
         refuse_unread(args, f"--{command.replace('_', '-')}",
@@ -751,6 +796,8 @@ def main(argv=None):
         print(f"  BBox: mean IoU {r['bbox_iou']:.3f}; Reasoning: its global motion right in {100 * r['motion']:.0f}%, "
               f"its gripper state in {100 * r['gripper']:.0f}%")
         return r
+    if args.layout_bias:
+        return layout_bias(args.root, args.episodes, data.EVAL_SEED_START + args.seed)
     if args.place_gain:
         path = next((p for p in args.data.split(",") if "long" in os.path.basename(p)), args.data)
         return place_gain_report(Policy(args.ckpt), path, label=args.ckpt)

@@ -1,5 +1,6 @@
 """The measuring instruments of eval.py and diagnostics.py: perturbations, intervals, funnels, effective rank, PNG
 output, image and action reliance, BBox parsing."""
+import json
 import re
 import struct
 import zlib
@@ -719,3 +720,24 @@ def test_cot_agreement_scores_count_the_subtask_confusion_and_the_parts():
     assert r["reach_by_hand"]["fingers open"]["reach"] == 1 and r["reach_by_hand"]["fingers open"]["none"] == 1
     assert np.isclose(r["bbox_iou"], (1 + 0.5) / 3) and np.isclose(r["motion"], 1 / 3)
     assert np.isclose(r["gripper"], 1 / 3)
+
+
+def test_layout_bias_splits_each_saved_result_by_whether_the_target_container_is_the_central_one(tmp_path, capsys):
+    """eval.py --layout-bias: a policy that failed exactly on the layouts whose target container is the more central
+    one scores 0 of those and all of the others; one that failed on none scores all of both."""
+    start, n = ev.data.EVAL_SEED_START, 20
+    central = dg.central_target("single", range(start, start + n))
+    assert 0 < central.sum() < n                       # both kinds of layout among these seeds
+    failed = [start + i for i in range(n) if central[i]]
+    r = {"n": n, "failed": failed}
+    k = int(central.sum())
+    assert dg.success_by_layout(r, central, start) == {"central": (0, k), "other": (n - k, n - k)}
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "summary.json").write_text(json.dumps({"success": {"single": r}}))
+    (tmp_path / "results" / "ablation_no_cot.json").write_text(json.dumps(
+        {"results": {"nocot single": {"n": n, "failed": []}, "nocot long": {"n": 5, "failed": []}}}))
+    out = ev.main(["--layout-bias", "--root", str(tmp_path), "--episodes", str(n)])
+    assert out["main run, latent"]["single"] == {"central": (0, k), "other": (n - k, n - k)}
+    assert out["no_cot, nocot"]["single"] == {"central": (k, k), "other": (n - k, n - k)}
+    assert sum(out["no_cot, nocot"]["long"]["central"]) + sum(out["no_cot, nocot"]["long"]["other"]) == 10   # 5 + 5
+    assert f"all of them, single: central {k}/{2 * k}" in capsys.readouterr().out
