@@ -18,6 +18,8 @@ commands are eval.py's:
     python eval.py --layout-bias                                   # is the target container the central one?
 """
 import collections
+import glob
+import json
 import os
 import re
 import struct
@@ -158,6 +160,45 @@ def success_by_layout(result, central, seed_start=data.EVAL_SEED_START):
     central = np.asarray(central[:result["n"]], bool)
     return {"central": (int(ok[central].sum()), int(central.sum())),
             "other": (int(ok[~central].sum()), int((~central).sum()))}
+
+
+def layout_bias(root, episodes, seed_start):
+    """python eval.py --layout-bias: the share of layouts whose target container is the more central one (training and
+    evaluation seeds of each suite), and every saved result under root split by it (diagnostics.success_by_layout).
+    A policy that picked the central container would do worse on the other layouts."""
+    central = {s: central_target(s, range(seed_start, seed_start + episodes)) for s in ("single", "long")}
+    for s in central:
+        train = central_target(s, range(episodes))
+        print(f"{s}: the target container is the more central one in {100 * train.mean():.0f}% of {episodes} "
+              f"training layouts and {100 * central[s].mean():.0f}% of {episodes} evaluation layouts (seeds from "
+              f"{seed_start}; half would carry no hint)")
+    runs = {}
+    if os.path.exists(f"{root}/results/summary.json"):
+        with open(f"{root}/results/summary.json") as f:
+            success = json.load(f)["success"]
+        runs["main run, latent"] = {s: success[s] for s in ("single", "long") if s in success}
+    for path in sorted(glob.glob(f"{root}/results/ablation_*.json")):
+        with open(path) as f:
+            res = json.load(f)["results"]
+        for key, r in res.items():             # "<mode> <suite>"
+            mode, suite = key.split()
+            runs.setdefault(f"{os.path.basename(path)[9:-5]}, {mode}", {})[suite] = r
+    out = {}
+    for name, by_suite in runs.items():
+        cells = []
+        for suite, r in by_suite.items():
+            if r["n"] > len(central[suite]) or min(r["failed"], default=seed_start) < seed_start:
+                continue                        # played other seeds than these
+            split = out.setdefault(name, {})[suite] = success_by_layout(r, central[suite], seed_start)
+            cells.append(f"{suite} " + ", ".join(f"{k} {a}/{b}" for k, (a, b) in split.items()))
+        if cells:
+            print(f"  {name}: " + "; ".join(cells))
+    for suite in ("single", "long"):           # all of them together (each policy counts once per layout it played)
+        tot = {k: np.sum([r[suite][k] for r in out.values() if suite in r], axis=0) for k in ("central", "other")}
+        if all(np.size(v) == 2 for v in tot.values()):
+            print(f"  all of them, {suite}: " + ", ".join(f"{k} {a}/{b} = {100 * a / max(b, 1):.0f}%"
+                                                         for k, (a, b) in tot.items()))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -29,9 +29,9 @@ import torch
 import data
 import sim
 from diagnostics import (FAR, ExpertPolicy, ReadoutWatch, ReleaseWatch, action_reliance, bbox_at_start, bench_model,
-                         central_target, cot_agreement_scores, frame_strip, oracle_boxes, oracle_world,
-                         place_gain_report, readout_after_first, readout_at_start, readout_scores, release_scores,
-                         subtask_after_first, subtask_at_start, success_by_layout, true_cot, write_png)
+                         cot_agreement_scores, frame_strip, layout_bias, oracle_boxes, oracle_world, place_gain_report,
+                         readout_after_first, readout_at_start, readout_scores, release_scores, subtask_after_first,
+                         subtask_at_start, true_cot, write_png)
 from model import ActionExpert, DiTConfig, build_model, generate, load_checkpoint, load_tokenizers
 from stage1_explicit import image_reliance, parse_config
 from stage3_flow import dit_state, reads_boxes
@@ -419,47 +419,6 @@ def cot_in_loop(ckpt, suite="single", episodes=50, seed_start=None, split="train
     policy.cot_log = []
     r = success_rate(policy, suite, episodes, split=split, seed_start=seed_start, log_every=10)
     return {**r, **cot_agreement_scores(policy.cot_log)}
-
-
-def layout_bias(root, episodes, seed_start):
-    """eval.py --layout-bias: the share of layouts whose target container is the more central one (training and
-    evaluation seeds of each suite), and every saved result under root split by it (diagnostics.success_by_layout).
-    A policy that picked the central container would do worse on the other layouts."""
-    import glob
-    import json
-    central = {s: central_target(s, range(seed_start, seed_start + episodes)) for s in ("single", "long")}
-    for s in central:
-        train = central_target(s, range(episodes))
-        print(f"{s}: the target container is the more central one in {100 * train.mean():.0f}% of {episodes} "
-              f"training layouts and {100 * central[s].mean():.0f}% of {episodes} evaluation layouts (seeds from "
-              f"{seed_start}; half would carry no hint)")
-    runs = {}
-    if os.path.exists(f"{root}/results/summary.json"):
-        with open(f"{root}/results/summary.json") as f:
-            success = json.load(f)["success"]
-        runs["main run, latent"] = {s: success[s] for s in ("single", "long") if s in success}
-    for path in sorted(glob.glob(f"{root}/results/ablation_*.json")):
-        with open(path) as f:
-            res = json.load(f)["results"]
-        for key, r in res.items():             # "<mode> <suite>"
-            mode, suite = key.split()
-            runs.setdefault(f"{os.path.basename(path)[9:-5]}, {mode}", {})[suite] = r
-    out = {}
-    for name, by_suite in runs.items():
-        cells = []
-        for suite, r in by_suite.items():
-            if r["n"] > len(central[suite]) or min(r["failed"], default=seed_start) < seed_start:
-                continue                        # played other seeds than these
-            split = out.setdefault(name, {})[suite] = success_by_layout(r, central[suite], seed_start)
-            cells.append(f"{suite} " + ", ".join(f"{k} {a}/{b}" for k, (a, b) in split.items()))
-        if cells:
-            print(f"  {name}: " + "; ".join(cells))
-    for suite in ("single", "long"):           # all of them together (each policy counts once per layout it played)
-        tot = {k: np.sum([r[suite][k] for r in out.values() if suite in r], axis=0) for k in ("central", "other")}
-        if all(np.size(v) == 2 for v in tot.values()):
-            print(f"  all of them, {suite}: " + ", ".join(f"{k} {a}/{b} = {100 * a / max(b, 1):.0f}%"
-                                                         for k, (a, b) in tot.items()))
-    return out
 
 
 def collect_takeovers(ckpt, suite, episodes, out, seed=0):
