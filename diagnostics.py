@@ -164,7 +164,7 @@ def success_by_layout(result, central, seed_start=data.EVAL_SEED_START):
 
 def layout_bias(root, episodes, seed_start):
     """python eval.py --layout-bias: the share of layouts whose target container is the more central one (training and
-    evaluation seeds of each suite), and every saved result under root split by it (diagnostics.success_by_layout).
+    evaluation seeds of each suite), and every saved result under root split by it (success_by_layout).
     A policy that picked the central container would do worse on the other layouts."""
     central = {s: central_target(s, range(seed_start, seed_start + episodes)) for s in ("single", "long")}
     for s in central:
