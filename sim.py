@@ -220,6 +220,7 @@ class PickPlaceEnv(gym.Env):
         self.renderer = mujoco.Renderer(self.model, image_size, image_size)
         self.cam, self.ee_site = self.model.camera("front").id, self.model.site("ee").id
         self.finger_geoms = {self.model.geom("finger_l").id, self.model.geom("finger_r").id}
+        self._local_points = {}       # geom id -> its outline points in its own frame (_geom_points)
         lo, hi = self.model.jnt_range[:3, 0], self.model.jnt_range[:3, 1]     # the hand cannot leave its joints
         self.observation_space = gym.spaces.Dict({
             "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
@@ -259,13 +260,18 @@ class PickPlaceEnv(gym.Env):
         return np.stack([c + f * pc[..., 0] / depth, c - f * pc[..., 1] / depth], -1)
 
     def _geom_points(self, g):
-        size = self.model.geom_size[g]
-        if self.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER:   # two rings trace a cylinder's outline
-            a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-            local = np.concatenate([np.c_[size[0] * np.cos(a), size[0] * np.sin(a), np.full(24, z)]
-                                    for z in (-size[1], size[1])])
-        else:                                                           # a box's 8 corners
-            local = np.array(np.meshgrid(*[[-s, s] for s in size])).reshape(3, -1).T
+        """World points (P, 3) that trace geom g's outline: its points in its own frame (fixed for the model's
+        lifetime, so made once: they were a third of the data collection's time), moved by its pose."""
+        local = self._local_points.get(g)
+        if local is None:
+            size = self.model.geom_size[g]
+            if self.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER:   # two rings trace a cylinder's outline
+                a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+                local = np.concatenate([np.c_[size[0] * np.cos(a), size[0] * np.sin(a), np.full(24, z)]
+                                        for z in (-size[1], size[1])])
+            else:                                                           # a box's 8 corners
+                local = np.array(np.meshgrid(*[[-s, s] for s in size])).reshape(3, -1).T
+            self._local_points[g] = local
         return self.data.geom_xpos[g] + local @ self.data.geom_xmat[g].reshape(3, 3).T
 
     def bbox(self, name):
