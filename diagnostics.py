@@ -182,7 +182,8 @@ def layout_bias(root, episodes, seed_start):
             res = json.load(f)["results"]
         for key, r in res.items():             # "<mode> <suite>"
             mode, suite = key.split()
-            runs.setdefault(f"{os.path.basename(path)[9:-5]}, {mode}", {})[suite] = r
+            tag = os.path.basename(path).removeprefix("ablation_").removesuffix(".json")
+            runs.setdefault(f"{tag}, {mode}", {})[suite] = r
     out = {}
     for name, by_suite in runs.items():
         cells = []

@@ -829,7 +829,7 @@ class ActionExpert(nn.Module):
 def sample_tau(n, dist, device=None):
     if dist == "uniform":
         return torch.rand(n, device=device)
-    if dist == "beta":   # s ~ Beta(1.5, 1) leans to 1, so tau = 1 - s leans to 0, the noise (GR00T: (0.999 - s) / 0.999)
+    if dist == "beta":   # s ~ Beta(1.5, 1) leans to 1, so tau = 1 - s leans to 0, the noise (GR00T: (0.999 - s)/0.999)
         return (1.0 - torch.distributions.Beta(1.5, 1.0).sample((n,))).to(device)
     raise ValueError(f"unknown tau distribution {dist!r}: use 'uniform' or 'beta'")
 

@@ -11,8 +11,9 @@ h is every hidden state of the Stage III sequence
 [image] [state] instruction " @ " <|start_of_thinking|> <|thinking|> x 3 <|end_of_thinking|> [img_next x 16],
 which has no action tokens, in training and at inference alike (the official code conditions on ground-truth action
 positions in training only). Padding is masked in the cross-attention. Two parameter groups: the VLM, and the DiT
-at a higher learning rate (here 6e-4 and 2e-3; the paper: 1e-5 and 1e-4); --freeze-vlm trains the DiT alone. A variant that writes its CoT
-text at inference (the text-CoT ablation, --init-stage stage1) keeps L_cot on its sequences (--cot-loss).
+at a higher learning rate (here 6e-4 and 2e-3; the paper: 1e-5 and 1e-4); --freeze-vlm trains the DiT alone. A
+variant that writes its CoT text at inference (the text-CoT ablation, --init-stage stage1) keeps L_cot on its
+sequences (--cot-loss).
 
     python stage3_flow.py                # loads runs/stage2/ckpt.pt, writes runs/stage3/ckpt.pt
     python stage3_flow.py --quick
