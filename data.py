@@ -45,7 +45,8 @@ import torch
 import sim
 from model import ACT, IMG_NEXT, MAX_MEMORY, PAD, TEXT, THINK, FastTokenizer, TextTokenizer, loc_word
 
-FORMAT_VERSION = 2          # 2: BBox as location words
+FORMAT_VERSION = 3          # 2: BBox as location words; 3: the roles laid out in random order (sim.sample_task),
+                            # the last frame's local motion read from the state after it (annotate)
 EVAL_SEED_START = 1_000_000
 TAKEOVER_SEED_START = 200_000    # recovery episodes (eval.py --takeover): training layouts the demos do not use
 HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
@@ -133,6 +134,7 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
                         else None)
           for k, v in rec.items()}
     ep["task"], ep["seed"], ep["release_start"] = task, seed, memory.state()
+    ep["final_state"] = obs["state"]             # after the last action: the last frame's local motion (annotate)
     return ep
 
 
@@ -314,12 +316,15 @@ def bbox_text(box):
     return "BBox: [" + "".join(loc_word(v) for v in box) + "]."
 
 
-def annotate(states, actions, object_pos, object_bboxes, obj_names, container_name):
+def annotate(states, actions, object_pos, object_bboxes, obj_names, container_name, final_state=None):
     """The CoT annotations of one trajectory: per step the segment, its target, the gripper state and the three
     CoT parts "Subtask: ...", "BBox: [...]", "Reasoning: ..." (the format of DESIGN.md, "The sequence").
 
-    states (T, 4), actions (T, 4), object_pos (T, K, 3), object_bboxes (T, K, 4); obj_names: K target phrases."""
+    states (T, 4), actions (T, 4), object_pos (T, K, 3), object_bboxes (T, K, 4); obj_names: K target phrases.
+    final_state (4,): the state after the last action, from which the last frame's local motion is read (without
+    it the last frame is "still", whatever its action did)."""
     ee, T = states[:, :3].astype(np.float64), len(states)
+    ee_after = np.concatenate([ee[1:], ee[-1:] if final_state is None else np.asarray(final_state[None, :3], float)])
     gripper = gripper_states(states[:, 3], actions[:, 3] > 0, ee)
     out = {k: [] for k in ("segment", "segment_target", "bbox", "cot_subtask", "cot_bbox", "cot_reasoning")}
     for kind, s, e, k in segment(gripper, ee, object_pos):
@@ -332,7 +337,7 @@ def annotate(states, actions, object_pos, object_bboxes, obj_names, container_na
             out["bbox"].append(box)
             out["cot_subtask"].append(f"Subtask: {sub}.")
             out["cot_bbox"].append(bbox_text(box))
-            out["cot_reasoning"].append(f"Reasoning: {reasoning_text(ee[t], ee[min(t + 1, T - 1)], goal, gripper[t])}.")
+            out["cot_reasoning"].append(f"Reasoning: {reasoning_text(ee[t], ee_after[t], goal, gripper[t])}.")
     out = {k: np.asarray(v) for k, v in out.items()}
     out["gripper"] = np.asarray(gripper)
     return out
@@ -410,7 +415,7 @@ def expert_segments(phases, expert_target, n_targets):
 def annotate_episode(ep):
     task = ep["task"]
     return annotate(ep["states"], ep["actions"], ep["object_pos"], ep["object_bboxes"],
-                    [task.names[n] for n in task.targets], task.names[task.container])
+                    [task.names[n] for n in task.targets], task.names[task.container], ep.get("final_state"))
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -185,7 +185,10 @@ def sample_task(rng, suite="single", holdout=(), split="train"):
     obj_names = [f"obj{i}" for i in rng.permutation(len(objs))]    # ids carry no hint of which is the target
     cont_names = [f"cont{i}" for i in rng.permutation(2)]
     names = dict(zip(obj_names, map(" ".join, objs))) | dict(zip(cont_names, map(" ".join, cons)))
-    order = cont_names + obj_names      # the big containers first
+    # The big containers first, each kind in random order: the first one laid out lands anywhere and the later ones
+    # where there is room left, farther out, so laid out target first the target container was the more central one
+    # in 70% of layouts (diagnostics.central_target).
+    order = [cont_names[i] for i in rng.permutation(2)] + [obj_names[i] for i in rng.permutation(len(objs))]
     is_cont = [n.startswith("cont") for n in order]
     xy = _sample_layout(rng, [0.09 if c else 0.045 for c in is_cont], [0.08 if c else 0.03 for c in is_cont])
     yaws = [0.0 if c else rng.uniform(-0.3, 0.3) for c in is_cont]    # containers stay axis-aligned
@@ -488,14 +491,14 @@ class ScriptedExpert:
     def resume(self):
         """Take over an episode in progress (another policy drove until now): read the target and the phase off the
         world instead of this expert's own history. The first target not yet in the container is the one; held
-        between the fingers it is lifted and carried on, else the hand opens and reaches for it again (or, already
+        between both fingers it is lifted and carried on, else the hand opens and reaches for it again (or, already
         open just above it, descends). The next act() goes on from there."""
         env = self.env
         self.task = env.task
         placed = [env.in_container(n) and not env.held(n) for n in self.task.targets]
         self._start_target(next((i for i, p in enumerate(placed) if not p), len(placed) - 1))
         obj, ee = env.body_pos(self.task.targets[self.target_index]), env.ee_pos()
-        if env.held(self.task.targets[self.target_index]) and np.linalg.norm(obj - ee) < HOLD_DIST:
+        if env.grasped(self.task.targets[self.target_index]) and np.linalg.norm(obj - ee) < HOLD_DIST:
             self.phase = "lift"
         elif env.gripper_opening() > 0.95 and np.all(np.abs(obj[:2] + self.jitter - ee[:2]) < 0.006) \
                 and obj[2] < ee[2] < self.hover_z + 0.02:

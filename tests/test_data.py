@@ -249,19 +249,21 @@ def test_left_is_image_left_and_forward_is_image_up():
     assert u_left < u and v_fwd < v and v_up < v    # columns grow to the right, rows downward
 
 
-def hand_made_trajectory():
+def hand_made_trajectory(final=False):
     """reach forward-left and down (t 0-5), close while holding still (6-8), carry backward-right (9-14),
-    open while holding still (15-17), retreat up (18-20)."""
+    open while holding still (15-17), retreat up (18-20); final: pass the state after the last move too."""
     moves = ([(-0.01, 0.01, -0.01)] * 6 + [(0, 0, 0)] * 3 + [(0.015, -0.015, 0)] * 6 + [(0, 0, 0)] * 3
              + [(0, 0, 0.015)] * 3)
-    ee = np.cumsum([(0.0, 0.0, 0.1)] + moves, axis=0)[:-1]          # ee[t + 1] - ee[t] = moves[t]
+    ee_all = np.cumsum([(0.0, 0.0, 0.1)] + moves, axis=0)
+    ee = ee_all[:-1]                                                   # ee[t + 1] - ee[t] = moves[t]
     T = len(ee)
     close = np.array([0] * 6 + [1] * 9 + [0] * 6, bool)
     opening = np.r_[[1.0] * 6, 1.0, 0.7, [0.5] * 8, 0.6, 0.75, [1.0] * 3]
     states = np.c_[ee, opening].astype(np.float32)
     actions = np.c_[np.zeros((T, 3)), np.where(close, 1.0, -1.0)].astype(np.float32)
     obj = np.repeat(ee[6][None, None], T, 0)                           # (T, 1, 3): the object at the grasp
-    return data.annotate(states, actions, obj, np.tile([0.1, 0.2, 0.3, 0.4], (T, 1, 1)), ["red cube"], "blue bowl")
+    return data.annotate(states, actions, obj, np.tile([0.1, 0.2, 0.3, 0.4], (T, 1, 1)), ["red cube"], "blue bowl",
+                         np.r_[ee_all[-1], 1.0] if final else None)
 
 
 def test_motion_reasoning_on_a_hand_made_trajectory():
@@ -279,6 +281,23 @@ def test_motion_reasoning_on_a_hand_made_trajectory():
                      "the gripper is open.")
     assert ann["cot_subtask"][9] == "Subtask: carry the red cube toward the blue bowl."
     assert ann["cot_bbox"][0] == "BBox: [<loc6><loc12><loc19><loc25>]."      # 64 bins: 6.4, 12.8, 19.2, 25.6
+
+
+def test_the_last_frame_reads_its_local_motion_from_the_state_after_it(single):
+    """The last frame's next state is not in the episode: annotate takes it as final_state (record_episode keeps
+    it) instead of calling the last frame "still" whatever its action did."""
+    assert hand_made_trajectory()["cot_reasoning"][-1].endswith("locally it is still; the gripper is open.")
+    assert hand_made_trajectory(final=True)["cot_reasoning"][-1].endswith("locally it is moving upper; "
+                                                                          "the gripper is open.")
+    env = sim.PickPlaceEnv("single")
+    ep = data.record_episode(env, 0)
+    env.close()
+    local = data.direction_words(ep["final_state"][:3] - ep["states"][-1][:3], data.LOCAL_DEAD_ZONE)
+    assert local != "still", "seed 0's last action moves the hand"
+    assert f"locally it is moving {local};" in data.annotate_episode(ep)["cot_reasoning"][-1]
+    assert "locally it is still;" in data.annotate_episode(ep | {"final_state": None})["cot_reasoning"][-1]
+    lasts = single["episode_starts"][1:] - 1          # the collected file's last frames (before: all of them still)
+    assert sum("locally it is still" in str(r) for r in single["cot_reasoning"][lasts]) < len(lasts) / 2
 
 
 # ---- tokenizers on the data ----------------------------------------------------------------------------------------
@@ -718,9 +737,11 @@ def test_place_boxes_of_single_follow_the_single_spot(tmp_path, monkeypatch):
     centre = lambda b: (b[:, :2] + b[:, 2:]) / 2
     release = d["phases"] == "open"
     held = centre(d["object_bboxes"][release][:, 0])
-    assert np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1).max() < 0.025
+    spot = np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1)
     monkeypatch.setattr(sim, "SINGLE_AT_FIRST", False)       # the centre's box: 3.2 cm off in the world, 2-3 px
-    assert np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1).min() > 0.03
+    off = np.linalg.norm(centre(data.place_bboxes(d)[release]) - held, axis=1)
+    assert spot.mean() < 0.02 and off.mean() > 0.03, (spot.mean(), off.mean())
+    assert (spot < off).all(), "on every release frame the spot's box is the nearer one"
 
 
 def test_place_points_are_the_target_and_where_the_expert_sets_it_down(single, long):

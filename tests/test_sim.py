@@ -377,6 +377,32 @@ def test_resume_reads_the_phase_off_the_world(env, long_env):
     assert (fresh.target_index, fresh.phase) == (1, "reach"), "the placed first object is not picked again"
 
 
+def test_resume_lifts_only_a_target_between_both_fingers(env, monkeypatch):
+    """A target that one finger touches is not in the hand: resume() opens and reaches again instead of lifting."""
+    run_expert(env, 5, until="lift")                          # the target between both fingers
+    fresh = sim.ScriptedExpert(env, seed=1)
+    fresh.resume()
+    assert fresh.phase == "lift"
+    one_finger = {next(iter(env.finger_geoms))}
+    monkeypatch.setattr(env, "_fingers_on", lambda name: one_finger)   # the same world, one finger on the target
+    assert env.held(env.task.targets[0]) and not env.grasped(env.task.targets[0])
+    fresh = sim.ScriptedExpert(env, seed=1)
+    fresh.resume()
+    assert fresh.phase != "lift"
+
+
+def test_the_roles_are_laid_out_in_random_order():
+    """The container laid out first lands anywhere and the second where there is room left, farther out: laid out
+    target first, the target container was the more central one in 70% of layouts. Now about half, as for objects."""
+    for suite in ("single", "long"):
+        rng, central, n = np.random.default_rng(0), 0, 400
+        for _ in range(n):
+            t = sim.sample_task(rng, suite)
+            r = lambda name: np.hypot(*t.layout[name][:2])
+            central += r(t.container) < r(next(d for d in t.distractors if d.startswith("cont")))
+        assert 0.42 < central / n < 0.58, (suite, central / n)     # 400 draws: std 0.025
+
+
 def test_copy_from_gives_a_world_that_moves_alike_and_apart():
     """copy_from copies the whole world: the copy and the original, moved alike, stay alike (positions, boxes,
     success); moving the copy alone leaves the original where it was."""
