@@ -172,18 +172,30 @@ def layout_bias(root, episodes, seed_start):
         print(f"{s}: the target container is the more central one in {100 * train.mean():.0f}% of {episodes} "
               f"training layouts and {100 * central[s].mean():.0f}% of {episodes} evaluation layouts (seeds from "
               f"{seed_start}; half would carry no hint)")
-    runs = {}
+    runs, older = {}, []
+
+    def current(saved, name):     # a result played on other layouts than sim's today cannot be split by them
+        if saved.get("layouts", 1) == sim.LAYOUT_VERSION:
+            return True
+        older.append(name)
+        return False
+
     if os.path.exists(f"{root}/results/summary.json"):
         with open(f"{root}/results/summary.json") as f:
-            success = json.load(f)["success"]
-        runs["main run, latent"] = {s: success[s] for s in ("single", "long") if s in success}
+            saved = json.load(f)
+        if current(saved, "summary.json"):
+            runs["main run, latent"] = {s: saved["success"][s] for s in ("single", "long") if s in saved["success"]}
     for path in sorted(glob.glob(f"{root}/results/ablation_*.json")):
         with open(path) as f:
-            res = json.load(f)["results"]
-        for key, r in res.items():             # "<mode> <suite>"
+            saved = json.load(f)
+        if not current(saved, os.path.basename(path)):
+            continue
+        for key, r in saved["results"].items():             # "<mode> <suite>"
             mode, suite = key.split()
             tag = os.path.basename(path).removeprefix("ablation_").removesuffix(".json")
             runs.setdefault(f"{tag}, {mode}", {})[suite] = r
+    if older:
+        print(f"  skipped, played on the layouts before sim.LAYOUT_VERSION {sim.LAYOUT_VERSION}: {', '.join(older)}")
     out = {}
     for name, by_suite in runs.items():
         cells = []

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 
 import data
+import sim
 from diagnostics import attention_png, bbox_at_start, bbox_attention, collect_latents, effective_rank, latent_figure
 from eval import (EXEC_HORIZON, FLOW_STEPS, GRASP_TOL, LIFT_Z, LONG_CAUSES, LONG_MARKS, MARKS, NOISE_SCALE,
                   PAPER_IMAGE, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
@@ -159,7 +160,7 @@ def pipeline(args):
               "threads": args.threads, "budget": asdict(B), "stage_times": stage_times, "modes": modes,
               "training": trained_stages(runs), "sampler": sampler(),
               "robust": [[p, q, r] for (p, q), r in robust.items()], "erank": erank, "role_acc": role_acc,
-              "captions": captions, "reliance": reliance, "grounding": grounding}
+              "captions": captions, "reliance": reliance, "grounding": grounding, "layouts": sim.LAYOUT_VERSION}
     with open(f"{res_dir}/summary.json", "w") as f:
         json.dump(record, f, indent=1, default=plain)
     write_results(root, args.update_readme)
@@ -238,7 +239,8 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
-           "machine": machine_line(), "train_s": times, "train_seed": train_seed, "results": {}}
+           "machine": machine_line(), "train_s": times, "train_seed": train_seed, "layouts": sim.LAYOUT_VERSION,
+           "results": {}}
     trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
     for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
         pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode)

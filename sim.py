@@ -55,6 +55,7 @@ LONG_PHRASES = ("put the {o} and then the {o2} {in} the {c}", "place the {o} {in
                 "move the {o} and then the {o2} {into} the {c}",
                 "put the {o} {in} the {c} and then put the {o2} {in} the {c}")
 MAX_STEPS = {"single": 120, "long": 240}
+LAYOUT_VERSION = 2     # 2: each kind of role laid out in random order (1: the targets first); saved with every result
 
 
 # ---------------------------------------------------------------- the MJCF, built here so the world is one file

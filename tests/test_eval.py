@@ -733,11 +733,17 @@ def test_layout_bias_splits_each_saved_result_by_whether_the_target_container_is
     k = int(central.sum())
     assert dg.success_by_layout(r, central, start) == {"central": (0, k), "other": (n - k, n - k)}
     (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "summary.json").write_text(json.dumps({"success": {"single": r}}))
+    now = ev.sim.LAYOUT_VERSION
+    (tmp_path / "results" / "summary.json").write_text(json.dumps({"success": {"single": r}, "layouts": now}))
     (tmp_path / "results" / "ablation_no_cot.json").write_text(json.dumps(
-        {"results": {"nocot single": {"n": n, "failed": []}, "nocot long": {"n": 5, "failed": []}}}))
+        {"results": {"nocot single": {"n": n, "failed": []}, "nocot long": {"n": 5, "failed": []}}, "layouts": now}))
+    (tmp_path / "results" / "ablation_text_cot__explicit.json").write_text(json.dumps(   # older layouts (no key)
+        {"results": {"explicit single": {"n": n, "failed": []}}}))
     out = ev.main(["--layout-bias", "--root", str(tmp_path), "--episodes", str(n)])
     assert out["main run, latent"]["single"] == {"central": (0, k), "other": (n - k, n - k)}
     assert out["no_cot, nocot"]["single"] == {"central": (k, k), "other": (n - k, n - k)}
     assert sum(out["no_cot, nocot"]["long"]["central"]) + sum(out["no_cot, nocot"]["long"]["other"]) == 10   # 5 + 5
-    assert f"all of them, single: central {k}/{2 * k}" in capsys.readouterr().out
+    assert not any(name.startswith("text_cot") for name in out), "played on other layouts: not split by these"
+    printed = capsys.readouterr().out
+    assert f"all of them, single: central {k}/{2 * k}" in printed
+    assert "skipped, played on the layouts before" in printed and "ablation_text_cot__explicit.json" in printed
