@@ -137,10 +137,10 @@ def place_gain_report(policy, dataset, label=""):
 # Layout: does where things lie tell the answer? (sim.sample_task lays out the target container first)
 # ----------------------------------------------------------------------------------------------------------------
 def central_target(suite, seeds, split="train"):
-    """Per seed: is the target container nearer the table's centre than the other container? sim.sample_task places
-    the target container first, uniformly, and the other one where there is room left, which tends to be farther
-    out: a policy could pick the central container without reading the instruction. The same env and seeds as
-    eval.success_rate, so that this lines up with its episodes."""
+    """Per seed: is the target container nearer the table's centre than the other container? The container laid out
+    first lands anywhere and the other one where there is room left, which tends to be farther out; until
+    sim.LAYOUT_VERSION 2 the target's came first, and a policy could have picked the central container without
+    reading the instruction. The same env and seeds as eval.success_rate, so that this lines up with its episodes."""
     env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
     out = []
     for seed in seeds:

@@ -186,9 +186,9 @@ def sample_task(rng, suite="single", holdout=(), split="train"):
     obj_names = [f"obj{i}" for i in rng.permutation(len(objs))]    # ids carry no hint of which is the target
     cont_names = [f"cont{i}" for i in rng.permutation(2)]
     names = dict(zip(obj_names, map(" ".join, objs))) | dict(zip(cont_names, map(" ".join, cons)))
-    # The big containers first, each kind in random order: the first one laid out lands anywhere and the later ones
-    # where there is room left, farther out, so laid out target first the target container was the more central one
-    # in 70% of layouts (diagnostics.central_target).
+    # The big containers first, each kind in random order. The first one laid out lands anywhere and the later ones
+    # where there is room left, farther out: with the target's laid out first (LAYOUT_VERSION 1) the target container
+    # was the more central one in 70% of layouts (diagnostics.central_target).
     order = [cont_names[i] for i in rng.permutation(2)] + [obj_names[i] for i in rng.permutation(len(objs))]
     is_cont = [n.startswith("cont") for n in order]
     xy = _sample_layout(rng, [0.09 if c else 0.045 for c in is_cont], [0.08 if c else 0.03 for c in is_cont])
