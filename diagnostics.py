@@ -195,7 +195,8 @@ def layout_bias(root, episodes, seed_start):
             tag = os.path.basename(path).removeprefix("ablation_").removesuffix(".json")
             runs.setdefault(f"{tag}, {mode}", {})[suite] = r
     if older:
-        print(f"  skipped, played on the layouts before sim.LAYOUT_VERSION {sim.LAYOUT_VERSION}: {', '.join(older)}")
+        print(f"  skipped, played on the layouts before sim.LAYOUT_VERSION {sim.LAYOUT_VERSION} or saved before "
+              f"results recorded it: {', '.join(older)}")
     out = {}
     for name, by_suite in runs.items():
         cells = []
