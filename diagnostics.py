@@ -811,10 +811,12 @@ def _median_ms(fn, n):
 
 def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     """What one action chunk at batch 1 is made of: median ms per part over `rounds` rounds (after a warm-up), every
-    part timed once per round so that a busy machine slows all of them alike."""
+    part timed once per round so that a busy machine slows all of them alike. The parts that eval.Policy computes
+    once (the instruction's FiLM parameters per episode, the DiT's adaLN parameters of its taus per policy) are timed
+    too, but they are not part of a chunk."""
     times, n_next = {}, model.cfg.n_img_next
     k = dit.cfg.flow_steps
-    instr, taus = torch.tensor([list(prompt)]), torch.arange(k) / k
+    instr = torch.tensor([list(prompt)])
     noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
 
     def timed(name, fn):
@@ -826,9 +828,12 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
         for r in range(rounds + 1):
             if r == 1:
                 times.clear()                                  # round 0 was the warm-up
-            timed("vision encoder (FiLM GRU, 4 convs, projector)", lambda: model.vision(image, instr))
+            films = timed("not per chunk: the instruction's FiLM parameters (GRU), once per episode",
+                          lambda: model.vision.film(instr) if model.vision.film is not None else None)
+            mods = timed(f"not per chunk: the DiT's adaLN of its {k} tau(s), once per policy", lambda: dit.step_mods(k))
+            timed("vision encoder (4 convs, projector)", lambda: model.vision(image, films=films))
             g = timed("first pass: vision encoder + image, state and prompt tokens",
-                      lambda: Generator(model, image, state, list(prompt) + [tok.start_think_id], len(prompt)))
+                      lambda: Generator(model, image, state, list(prompt) + [tok.start_think_id], len(prompt), films))
             for _ in range(2):
                 timed("one thinking pass (x2)", lambda: g.think(1))
             timed("last thinking pass + <|end_of_thinking|> + 16 img_next", lambda: g.feed(
@@ -837,10 +842,9 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
             cond, pad = g.condition()
             ctx = timed("DiT context, once per chunk (state token, cond_proj, cross k/v)",
                         lambda: dit.context(state, cond, pad))
-            mods = timed(f"DiT adaLN of the {k} tau(s), once per chunk", lambda: dit.timestep(taus))
             for i in range(k):
                 timed(f"DiT velocity, one Euler step (x{k})", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
-            g = Generator(model, image, state, prompt)
+            g = Generator(model, image, state, prompt, films=films)
             for _ in range(n_cot):
                 timed("explicit: one CoT token pass (argmax + feed)", lambda: g.feed([int(g.logits().argmax())], [TEXT]))
     return {k: float(np.median(v)) for k, v in times.items()}
@@ -851,7 +855,8 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     per inference mode (the modes interleaved, call by call, on the same observation).
     The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
     and FAST decoding for its mean FAST length: the real token counts of a trained model. flow_steps: the DiT's
-    Euler steps per chunk (eval.FLOW_STEPS, what Policy takes)."""
+    Euler steps per chunk (eval.FLOW_STEPS, what Policy takes). Like eval.Policy, the modes get the instruction's FiLM
+    parameters and the DiT's adaLN parameters computed once; the *_per_chunk modes compute them in every chunk."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     tok, fast = data.build_tokenizers(data_path)
@@ -880,8 +885,16 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     prompt = data.prompt_ids(tok, "put the red cube in the blue bowl")
     image, state = b["image"][:1], b["state"][:1]
     res.update({f"part: {k}": v for k, v in chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, n).items()})
-    modes = {"latent_dit": dict(mode="latent", dit=dit), "latent_fast": dict(mode="latent", max_act=n_act),
-             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
+    with torch.inference_mode():   # what eval.Policy computes once per episode (films) and once per policy (mods)
+        films = model.vision.film(torch.tensor([list(prompt)])) if model.vision.film is not None else None
+        mods = dit.step_mods(flow_steps)
+    # the *_per_chunk modes compute the FiLM parameters and the DiT's adaLN parameters at every chunk, as the policy
+    # did before it kept them (the same code otherwise): the saving, measured in the same rounds
+    modes = {"latent_dit": dict(mode="latent", dit=dit, mods=mods, films=films),
+             "latent_fast": dict(mode="latent", max_act=n_act, films=films),
+             "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act, films=films),
+             "latent_dit_per_chunk": dict(mode="latent", dit=dit),
+             "explicit_fast_per_chunk": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
     times = {name: [] for name in modes}
     for i in range(n_calls + 1):
         for name, kw in modes.items():
@@ -892,6 +905,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     for name, t in times.items():
         res[f"{name}_ms"], res[f"{name}_p90_ms"] = float(np.median(t)), float(np.percentile(t, 90))
     res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
+    res["explicit_over_latent_dit_per_chunk"] = res["explicit_fast_per_chunk_ms"] / res["latent_dit_per_chunk_ms"]
     res["n_calls"] = n_calls
     return res
 

@@ -111,6 +111,9 @@ class Policy:
         # policy that only watches another act, by diagnostics.ReadoutWatch through remember())
         self.reads_memory = self.dit is not None and self.dit.cfg.memory
         self.memory, self.memory_now = data.ReleaseMemory(), 0
+        # what depends on the prompt alone (the FiLM parameters of the instruction, per prompt: reset) or on the weights
+        # alone (the DiT's adaLN parameters of its Euler taus, per step count), computed once instead of at every query
+        self.films, self.mods = {}, {}
 
     def reset(self, instruction):
         self.queue, self.last_state = [], None
@@ -119,6 +122,10 @@ class Policy:
                         for k in range(data.MAX_MEMORY + 1)]
         self.prompt = self.prompts[0]
         self.memory, self.memory_now = data.ReleaseMemory(), 0
+        if self.model.vision.film is not None:    # the instruction is given once per episode: its FiLM parameters too
+            with torch.inference_mode():
+                self.films = {p: self.model.vision.film(torch.tensor([p], device=self.device))
+                              for p in set(map(tuple, self.prompts))}
 
     def reseed(self, episode):
         """The DiT's noise for an episode from its seed alone (rollout calls it), so that a sampling policy
@@ -166,10 +173,18 @@ class Policy:
             if self.true_cot:    # each part tokenised on its own, as data.SequenceDataset does
                 cot_ids = [i for part in obs["cot"][:self.true_cot] for i in self.tok.encode(part)]
                 max_cot = 0 if self.true_cot == 3 else max_cot - len(cot_ids)
-        out = generate(self.model, self.tok, image, state, self.prompts[self.memory_now], self.mode, n_think=3,
-                       img_next=self.img_next, dit=self.dit, action_shape=(self.dcfg["horizon"], 4),
-                       generator=self.gen, noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world,
-                       memory=memory, cot_ids=cot_ids, max_cot=max_cot)
+        prompt, films, mods = self.prompts[self.memory_now], None, None
+        films = self.films.get(tuple(prompt))     # None (computed in generate) for a prompt not made by reset()
+        with torch.inference_mode():
+            if self.dit is not None:
+                steps = flow_steps or self.dit.cfg.flow_steps
+                if steps not in self.mods:
+                    self.mods[steps] = self.dit.step_mods(steps, self.device)
+                mods = self.mods[steps]
+        out = generate(self.model, self.tok, image, state, prompt, self.mode, n_think=3, img_next=self.img_next,
+                       dit=self.dit, action_shape=(self.dcfg["horizon"], 4), generator=self.gen,
+                       noise_scale=noise_scale, flow_steps=flow_steps, boxes=boxes, world=world, memory=memory,
+                       cot_ids=cot_ids, max_cot=max_cot, films=films, mods=mods)
         if self.cot_log is not None:
             self.cot_log.append((obs["cot"], out["cot"], float(obs["state"][3])))
         return out

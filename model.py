@@ -389,15 +389,20 @@ class VisionEncoder(nn.Module):
         x = self.ground(tokens).view(B, g, g, 2, s, s)                 # token (i, j) -> its s x s sub-cells
         return x.permute(0, 3, 1, 4, 2, 5).reshape(B, 2, g * s, g * s)
 
-    def forward(self, image, instr=None):
+    def forward(self, image, instr=None, films=None):
+        """films: self.film(instr), computed before (an episode's instruction does not change, so eval.Policy computes
+        them once per prompt); instr is then not read."""
         B, H, W, _ = image.shape
         x = image.permute(0, 3, 1, 2).float() / 127.5 - 1.0        # (B, 3, H, W) in [-1, 1]
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
                                 indexing="ij")
         x = torch.cat([x, xs.expand(B, 1, H, W), ys.expand(B, 1, H, W)], 1)   # (B, 5, H, W)
-        if self.film is not None and instr is None:
-            raise ValueError("this vision encoder is conditioned on the instruction (FiLM): pass its token ids")
-        films = self.film(instr) if self.film is not None else [None] * len(self.convs)
+        if self.film is None:
+            films = [None] * len(self.convs)
+        elif films is None:
+            if instr is None:
+                raise ValueError("this vision encoder is conditioned on the instruction (FiLM): pass its token ids")
+            films = self.film(instr)
         for conv, norm, gb in zip(self.convs, self.norms, films):
             x = norm(conv(x))
             if gb is not None:
@@ -495,10 +500,11 @@ class LaRAVLA(nn.Module):
         types[:, -1] = STATE
         return types
 
-    def prefix(self, image, state, instr=None):
+    def prefix(self, image, state, instr=None, films=None):
         """The Nv image tokens and the state token: (B, Nv + 1, d) embeddings and their types.
-        state: the normalised (B, 4) [x, y, z, opening]; only its VLM_STATE columns enter the VLM."""
-        x = torch.cat([self.vision(image, instr), self.state_proj(state[:, list(VLM_STATE)])[:, None]], 1)
+        state: the normalised (B, 4) [x, y, z, opening]; only its VLM_STATE columns enter the VLM.
+        films: the FiLM parameters of instr, computed before (VisionEncoder.forward)."""
+        x = torch.cat([self.vision(image, instr, films), self.state_proj(state[:, list(VLM_STATE)])[:, None]], 1)
         return x, self.prefix_types(image.shape[0], x.device)
 
     def positions(self, types):
@@ -812,15 +818,26 @@ class ActionExpert(nn.Module):
         """a_tau (B, H, D), tau (B,), state (B, S), cond (B, T, d_cond), cond_pad (B, T) True at padding."""
         return self.velocity(a_tau, self.timestep(tau), self.context(state, cond, cond_pad, boxes, world, memory))
 
-    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None, world=None, memory=None):
+    def step_mods(self, steps, device=None):
+        """The adaLN parameters of euler_sample's `steps` taus (n_layer, steps, 1, 6d): they depend on the weights
+        alone, so a policy computes them once and passes them to every sample() (eval.Policy)."""
+        dt = 1.0 / steps
+        taus = torch.tensor([i * dt for i in range(steps)], device=device)   # euler_sample's taus, exactly
+        return self.timestep(taus)
+
+    def sample(self, noise, state, cond, cond_pad, steps=None, boxes=None, world=None, memory=None, mods=None):
         """The same as euler_sample(lambda a, tau: self(a, tau, state, cond, cond_pad), noise, steps), with the work
-        that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus.
-        boxes (B, 8): read by a box-head DiT instead of its readout's (a diagnostic: eval.py --true-boxes)."""
+        that no step changes done once per chunk: the context, and the adaLN parameters of all the steps' taus
+        (or mods = step_mods(steps), computed before). boxes (B, 8): read by a box-head DiT instead of its readout's
+        (a diagnostic: eval.py --true-boxes)."""
         steps = steps or self.cfg.flow_steps
+        if mods is None:
+            mods = self.step_mods(steps, noise.device)                           # (n_layer, steps, 1, 6d)
+        elif mods.shape[:2] != (len(self.blocks), steps):
+            raise ValueError(f"mods of shape {tuple(mods.shape)}: step_mods({steps}) gives ({len(self.blocks)}, "
+                             f"{steps}, 1, {6 * self.cfg.d_model})")
         ctx = self.context(state, cond, cond_pad, boxes, world, memory)
         a, dt = noise, 1.0 / steps
-        taus = torch.tensor([i * dt for i in range(steps)], device=noise.device)   # euler_sample's taus, exactly
-        mods = self.timestep(taus)                                               # (n_layer, steps, 1, 6d)
         for i in range(steps):
             a = a + dt * self.velocity(a, mods[:, i:i + 1], ctx)
         return a
@@ -864,13 +881,13 @@ def euler_sample(velocity, noise, steps):
 class Generator:
     """Incremental decoding of one policy query with a KV cache: each feed() is one pass over its new positions."""
 
-    def __init__(self, model, image, state, prompt_ids, n_instr=None):
+    def __init__(self, model, image, state, prompt_ids, n_instr=None, films=None):
         """The first pass: image tokens, state token and the prompt [BOS] instruction " @ " (and what follows it).
         The first n_instr prompt ids (default all) are the instruction that the FiLM encoder reads, as in training
-        (data.collate's "instr")."""
+        (data.collate's "instr"); films, if given, are its FiLM parameters, computed before (model.vision.film)."""
         self.model, self.cache, self.hidden = model, None, []
         ids = torch.tensor([list(prompt_ids)], dtype=torch.long, device=image.device)
-        x, pre_types = model.prefix(image, state, ids[:, :n_instr])
+        x, pre_types = model.prefix(image, state, ids[:, :n_instr], films)
         self.types = pre_types[:, :0]
         self._run(torch.cat([x, model.tok_emb(ids)], 1), torch.cat([pre_types, torch.full_like(ids, TEXT)], 1))
 
@@ -907,7 +924,7 @@ class Generator:
 @torch.inference_mode()
 def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_next=True, dit=None,
              max_cot=100, max_act=64, action_shape=(8, 4), generator=None, noise_scale=1.0, flow_steps=None,
-             boxes=None, world=None, memory=None, cot_ids=None):
+             boxes=None, world=None, memory=None, cot_ids=None, films=None, mods=None):
     """One policy query for a single observation (B = 1).
 
     mode "explicit": decode the CoT text until the model emits <img_next> (" Action:" without img_next), then the
@@ -923,6 +940,9 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
     cot_ids (explicit mode, a diagnostic): the CoT begins with these tokens, fed in one pass instead of decoded (parts
     of the frame's true CoT, diagnostics.true_cot); decoding goes on from there for at most max_cot tokens (0: the
     CoT is exactly cot_ids).
+    films, mods: what depends on the prompt alone and on the DiT's weights alone, computed before (eval.Policy does,
+    once per episode and once per sampler): the vision encoder's FiLM parameters of the instruction
+    (model.vision.film(prompt ids)), and the DiT's adaLN parameters of its Euler taus (ActionExpert.step_mods).
     Returns {"fast": list of FAST ids or None, "actions": (H, D) normalised chunk or None, "cot": decoded text,
     "cot_ids": the CoT's token ids as generated}.
     """
@@ -941,11 +961,12 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
         nxt_ids, nxt_types = nxt_ids + act_text, nxt_types + [TEXT] * len(act_text)
     cot = []
     if mode == "latent":
-        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id], n_instr=len(prompt_ids))
+        g = Generator(model, image, state, list(prompt_ids) + [tok.start_think_id], n_instr=len(prompt_ids),
+                      films=films)
         g.think(n_think - 1)
         g.feed([tok.think_id, tok.end_think_id] + nxt_ids, [THINK, TEXT] + nxt_types, latent_first=True)
     else:
-        g = Generator(model, image, state, prompt_ids)
+        g = Generator(model, image, state, prompt_ids, films=films)
         stop = {tok.img_next_id} | ({nxt_ids[0]} if nxt_ids else set())
         if cot_ids is not None:
             cot = list(cot_ids)
@@ -963,7 +984,7 @@ def generate(model, tok, image, state, prompt_ids, mode, n_think=N_THINK, img_ne
         cond, pad = g.condition()
         noise = noise_scale * torch.randn(1, *action_shape, generator=generator).to(image.device)   # a CPU generator
         out["actions"] = dit.sample(noise, state, cond, pad, steps=flow_steps, boxes=boxes, world=world,
-                                    memory=memory)[0]
+                                    memory=memory, mods=mods)[0]
         return out
     allowed = torch.full((model.cfg.vocab_size,), float("-inf"), device=image.device)
     allowed[tok.action_offset:tok.action_offset + tok.n_action] = 0.0

@@ -252,6 +252,14 @@ def test_dit_sampler_with_per_chunk_caches_matches_plain_euler_steps():
         zero = torch.zeros_like(noise)      # eval's default: one step from zero noise is the velocity at tau = 0,
         assert torch.allclose(dit.sample(zero, state, cond, pad, 1),      # the DiT's estimate of E[a - eps] = E[a]
                               dit(zero, torch.zeros(3), state, cond, pad), atol=1e-6)
+        for steps in (1, 3):                # the adaLN parameters computed once (eval.Policy) give the same chunk
+            mods = dit.step_mods(steps)
+            assert torch.equal(dit.sample(noise, state, cond, pad, steps, mods=mods),
+                               dit.sample(noise, state, cond, pad, steps))
+        assert not torch.allclose(dit.sample(noise, state, cond, pad, 3, mods=dit.step_mods(3) * 0.5),
+                                  dit.sample(noise, state, cond, pad, 3), atol=1e-3)   # and they are what it reads
+        with pytest.raises(ValueError, match="step_mods"):
+            dit.sample(noise, state, cond, pad, 3, mods=dit.step_mods(1))
 
 
 def test_kv_cached_generation_matches_the_training_forward():
@@ -303,6 +311,9 @@ def test_film_makes_the_visual_tokens_depend_on_the_instruction_in_order():
         assert not torch.allclose(model.vision(image, a), model.vision(image, b), atol=1e-4)
         padded = torch.cat([a, torch.zeros(1, 3, dtype=torch.long)], 1)           # right padding is ignored
         assert torch.allclose(model.vision(image, a), model.vision(image, padded), atol=1e-6)
+        # the FiLM parameters computed once per episode (eval.Policy) stand in for the instruction
+        assert torch.equal(model.vision(image, films=model.vision.film(a)), model.vision(image, a))
+        assert torch.equal(model.vision(image, b, films=model.vision.film(a)), model.vision(image, a))
 
 
 def test_cell_coverage_is_the_share_of_each_cell_inside_the_box():

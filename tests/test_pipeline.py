@@ -5,6 +5,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 import eval as ev
 import pipeline as P
@@ -110,6 +111,38 @@ def test_policy_takes_the_euler_steps_it_is_given(quick_root):
     assert not np.allclose(chunk[1, 0], chunk[4, 0]), "4 Euler steps integrate further than the first velocity"
     with pytest.raises(ValueError, match="flow_steps"):
         ev.Policy(ck, flow_steps=0)
+
+
+def test_policy_computes_the_instruction_film_and_the_dit_taus_once_and_acts_as_without_them(quick_root, monkeypatch):
+    """eval.Policy computes the FiLM parameters of its prompts at reset and the DiT's adaLN parameters of its taus once
+    (issue 10: they were computed again at every chunk). Every mode acts exactly as generate() without them does, and
+    what it computed is what it reads."""
+    import sim
+    import model as M
+    env = sim.PickPlaceEnv("single")
+    obs, info = env.reset(seed=ev.data.EVAL_SEED_START)
+    env.close()
+    plain = M.generate
+    for stage, mode in (("stage3", "latent"), ("stage3", "nocot"), ("stage1", "explicit")):
+        policy = ev.Policy(os.path.join(quick_root, "runs", stage, "ckpt.pt"), mode=mode)
+        policy.reset(info["instruction"])
+        assert set(policy.films) == set(map(tuple, policy.prompts))
+        seen = {}
+        monkeypatch.setattr(ev, "generate", lambda *a, **k: seen.update(k) or plain(*a, **k))
+        cached = policy.query(obs)
+        assert seen["films"] is policy.films[tuple(policy.prompt)]
+        assert (seen["mods"] is None) == (stage == "stage1")
+        monkeypatch.setattr(ev, "generate", lambda *a, **k: plain(*a, **{**k, "films": None, "mods": None}))
+        again = policy.query(obs)
+        assert cached["cot_ids"] == again["cot_ids"] and cached["fast"] == again["fast"]
+        if stage == "stage3":
+            assert torch.equal(cached["actions"], again["actions"])
+        monkeypatch.setattr(ev, "generate", plain)
+        key = tuple(policy.prompt)                           # the cached parameters are the ones it acts on
+        policy.films[key] = [(gamma, beta + 1.0) for gamma, beta in policy.films[key]]
+        moved = policy.query(obs)
+        key = "actions" if stage == "stage3" else "cot_ids"
+        assert not (torch.equal(moved[key], cached[key]) if stage == "stage3" else moved[key] == cached[key])
 
 
 def test_takeover_data_from_a_trained_policy_load_as_a_dataset(quick_root, tmp_path):
