@@ -403,6 +403,9 @@ class VisionEncoder(nn.Module):
             if instr is None:
                 raise ValueError("this vision encoder is conditioned on the instruction (FiLM): pass its token ids")
             films = self.film(instr)
+        elif len(films) != len(self.convs):
+            raise ValueError(f"{len(films)} FiLM (gamma, beta) pairs for {len(self.convs)} conv layers: pass "
+                             f"self.film(instr) of this encoder")
         for conv, norm, gb in zip(self.convs, self.norms, films):
             x = norm(conv(x))
             if gb is not None:

@@ -314,6 +314,8 @@ def test_film_makes_the_visual_tokens_depend_on_the_instruction_in_order():
         # the FiLM parameters computed once per episode (eval.Policy) stand in for the instruction
         assert torch.equal(model.vision(image, films=model.vision.film(a)), model.vision(image, a))
         assert torch.equal(model.vision(image, b, films=model.vision.film(a)), model.vision(image, a))
+        with pytest.raises(ValueError, match="FiLM"):     # zip() would drop the conv layers past the last pair
+            model.vision(image, films=model.vision.film(a)[:-1])
 
 
 def test_cell_coverage_is_the_share_of_each_cell_inside_the_box():
