@@ -173,7 +173,7 @@ class Policy:
             if self.true_cot:    # each part tokenised on its own, as data.SequenceDataset does
                 cot_ids = [i for part in obs["cot"][:self.true_cot] for i in self.tok.encode(part)]
                 max_cot = 0 if self.true_cot == 3 else max_cot - len(cot_ids)
-        prompt, films, mods = self.prompts[self.memory_now], None, None
+        prompt, mods = self.prompts[self.memory_now], None
         films = self.films.get(tuple(prompt))     # None (computed in generate) for a prompt not made by reset()
         with torch.inference_mode():
             if self.dit is not None:
