@@ -541,7 +541,7 @@ class Args:
     pipeline: bool = False
     """run everything: data, Stages I-III, every evaluation, results/summary.md, the README's results section"""
     quick: bool = False
-    """with --pipeline: tiny budgets end to end (about 2 minutes); never touches the README"""
+    """with --pipeline: tiny budgets end to end (about 20 seconds); never touches the README"""
     root: str = "."
     """folder that holds data/, runs/ and results/"""
     update_readme: bool = True
@@ -587,7 +587,8 @@ class Args:
     """for an explicit-CoT --ckpt: its decoded CoT along its own rollouts (--episodes of --suite) against the true CoT
     of each frame: which segment its Subtask names when the truth is each one, the BBox IoU, the Reasoning's parts"""
     layout_bias: bool = False
-    """how often the target container is the more central of the two (sim.sample_task lays it out first), on
+    """how often the target container is the more central of the two (sim.sample_task laid it out first before
+    sim.LAYOUT_VERSION 2; results played on those layouts are skipped), on
     --episodes evaluation seeds and as many training seeds of each suite, and the success of each policy whose results
     lie under --root (results/summary.json, results/ablation_*.json) on those layouts and on the others"""
     failures: str = ""
