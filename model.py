@@ -595,7 +595,7 @@ N_THINK = len(COT_PARTS)   # thinking latents: one per CoT part, so Stage II's c
 def vlm_losses(model, batch, use_cache=True):
     """L_cot, L_vis, L_act_dis for one batch (the stage scripts weight them), and, for the logs only, L_cot of each
     CoT part still explicit (L_subtask, L_bbox, L_reasoning: which part the model finds hard, and which uses the
-    image; see eval.image_reliance)."""
+    image; see stage1_explicit.image_reliance)."""
     h, types = model(batch, use_cache=use_cache)
     n_pre = model.cfg.n_vis + 1
     h_text = h[:, n_pre:]                                            # (B, L, d)

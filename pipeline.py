@@ -426,7 +426,7 @@ def write_summary(rec, B, root, robust):
             f"The main Stage I model's losses on {B.reliance_samples} training samples with their own images and "
             "with the images shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and "
             "L_reasoning are L_cot's parts. A loss that rises with shuffled images is one that the image answers "
-            "(`eval.image_reliance`, also printed at the end of every Stage I run):", "",
+            "(`stage1_explicit.image_reliance`, also printed at the end of every Stage I run):", "",
             md_table(["loss", "own images", "shuffled images", "shuffled / own"],
                      [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
                       for k, v in rec['reliance'].items()]), "",

@@ -12,7 +12,7 @@ for its target, so x, y would tell the answer and the model would never learn to
 pretrained VLM's grounding: L_ground, a head on the visual tokens that marks the cells of the named object and
 container (model.grounding_loss), and 16 grounding questions per step about any thing of a fresh scene
 (data.GroundingQuestions; their CoT loss is L_qa). At the end the run prints its image reliance (each loss with own
-and with shuffled images; eval.image_reliance) and writes it to image_reliance.json.
+and with shuffled images; image_reliance below) and writes it to image_reliance.json.
 
 L_vis is the L1 distance to the EMA target encoder's latents of the future frame; the target is updated every
 `ema_every` steps by theta_bar = tau_v * theta_bar + (1 - tau_v) * theta. AdamW, cosine schedule with 10% warm-up.
