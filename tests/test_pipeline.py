@@ -138,11 +138,10 @@ def test_policy_computes_the_instruction_film_and_the_dit_taus_once_and_acts_as_
         if stage == "stage3":
             assert torch.equal(cached["actions"], again["actions"])
         monkeypatch.setattr(ev, "generate", plain)
-        key = tuple(policy.prompt)                           # the cached parameters are the ones it acts on
-        policy.films[key] = [(gamma, beta + 1.0) for gamma, beta in policy.films[key]]
-        moved = policy.query(obs)
-        key = "actions" if stage == "stage3" else "cot_ids"
-        assert not (torch.equal(moved[key], cached[key]) if stage == "stage3" else moved[key] == cached[key])
+        if stage == "stage3":      # the cached parameters are the ones it acts on (a continuous chunk shows any change)
+            key = tuple(policy.prompt)
+            policy.films[key] = [(gamma, beta + 1.0) for gamma, beta in policy.films[key]]
+            assert not torch.equal(policy.query(obs)["actions"], cached["actions"])
 
 
 def test_takeover_data_from_a_trained_policy_load_as_a_dataset(quick_root, tmp_path):
