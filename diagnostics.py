@@ -816,7 +816,6 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     too, but they are not part of a chunk."""
     times, n_next = {}, model.cfg.n_img_next
     k = dit.cfg.flow_steps
-    instr = torch.tensor([list(prompt)])
     noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
 
     def timed(name, fn):
@@ -829,7 +828,7 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
             if r == 1:
                 times.clear()                                  # round 0 was the warm-up
             films = timed("not per chunk: the instruction's FiLM parameters (GRU), once per episode",
-                          lambda: model.vision.film(instr) if model.vision.film is not None else None)
+                          lambda: model.instruction_films(prompt))
             mods = timed(f"not per chunk: the DiT's adaLN of its {k} tau(s), once per policy", lambda: dit.step_mods(k))
             timed("vision encoder (4 convs, projector)", lambda: model.vision(image, films=films))
             g = timed("first pass: vision encoder + image, state and prompt tokens",
@@ -886,8 +885,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     image, state = b["image"][:1], b["state"][:1]
     res.update({f"part: {k}": v for k, v in chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, n).items()})
     with torch.inference_mode():   # what eval.Policy computes once per episode (films) and once per policy (mods)
-        films = model.vision.film(torch.tensor([list(prompt)])) if model.vision.film is not None else None
-        mods = dit.step_mods(flow_steps)
+        films, mods = model.instruction_films(prompt), dit.step_mods(flow_steps)
     # the *_per_chunk modes compute the FiLM parameters and the DiT's adaLN parameters at every chunk, as the policy
     # did before it kept them (the same code otherwise): the saving, measured in the same rounds
     modes = {"latent_dit": dict(mode="latent", dit=dit, mods=mods, films=films),

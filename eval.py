@@ -122,10 +122,8 @@ class Policy:
                         for k in range(data.MAX_MEMORY + 1)]
         self.prompt = self.prompts[0]
         self.memory, self.memory_now = data.ReleaseMemory(), 0
-        if self.model.vision.film is not None:    # the instruction is given once per episode: its FiLM parameters too
-            with torch.inference_mode():
-                self.films = {p: self.model.vision.film(torch.tensor([p], device=self.device))
-                              for p in set(map(tuple, self.prompts))}
+        # the instruction is given once per episode: its FiLM parameters too
+        self.films = {p: self.model.instruction_films(p) for p in set(map(tuple, self.prompts))}
 
     def reseed(self, episode):
         """The DiT's noise for an episode from its seed alone (rollout calls it), so that a sampling policy

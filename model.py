@@ -510,6 +510,14 @@ class LaRAVLA(nn.Module):
         x = torch.cat([self.vision(image, instr, films), self.state_proj(state[:, list(VLM_STATE)])[:, None]], 1)
         return x, self.prefix_types(image.shape[0], x.device)
 
+    @torch.inference_mode()
+    def instruction_films(self, prompt_ids):
+        """The FiLM parameters of one instruction (a list of ids), for generate(films=): an episode's instruction does
+        not change, so a policy computes them once (eval.Policy.reset). None for an encoder without FiLM."""
+        if self.vision.film is None:
+            return None
+        return self.vision.film(torch.tensor([list(prompt_ids)], device=self.tok_emb.weight.device))
+
     def positions(self, types):
         """Position ids that skip padding, so a left-padded row still counts 0, 1, 2, ... over its real tokens."""
         pos = (types != PAD).long().cumsum(1) - 1
