@@ -849,13 +849,24 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
+class FreeDiT:
+    """A stand-in action expert that costs nothing: its "chunk" is the noise it is given. generate(dit=FreeDiT())
+    times everything of the latent + DiT chunk but the DiT (the VLM passes, the condition, the noise), so
+    explicit / that time is the highest ratio that any saving in the DiT could reach (bench_model)."""
+
+    def sample(self, noise, *args, **kwargs):
+        return noise
+
+
 def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_steps=1):
     """Forward+backward of a Stage I and a Stage II (k = 3) batch, the parts of one action chunk, and one action chunk
     per inference mode (the modes interleaved, call by call, on the same observation).
     The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
     and FAST decoding for its mean FAST length: the real token counts of a trained model. flow_steps: the DiT's
     Euler steps per chunk (eval.FLOW_STEPS, what Policy takes). Like eval.Policy, the modes get the instruction's FiLM
-    parameters and the DiT's adaLN parameters computed once; the *_per_chunk modes compute them in every chunk."""
+    parameters and the DiT's adaLN parameters computed once; the *_per_chunk modes compute them in every chunk.
+    latent_free_dit is the latent chunk with a DiT that costs nothing (FreeDiT): explicit_over_latent_free_dit is the
+    ceiling of the ratio that no saving in the DiT can pass."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     tok, fast = data.build_tokenizers(data_path)
@@ -891,6 +902,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     modes = {"latent_dit": dict(mode="latent", dit=dit, mods=mods, films=films),
              "latent_fast": dict(mode="latent", max_act=n_act, films=films),
              "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act, films=films),
+             "latent_free_dit": dict(mode="latent", dit=FreeDiT(), films=films),
              "latent_dit_per_chunk": dict(mode="latent", dit=dit),
              "explicit_fast_per_chunk": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
     times = {name: [] for name in modes}
@@ -903,6 +915,7 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     for name, t in times.items():
         res[f"{name}_ms"], res[f"{name}_p90_ms"] = float(np.median(t)), float(np.percentile(t, 90))
     res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
+    res["explicit_over_latent_free_dit"] = res["explicit_fast_ms"] / res["latent_free_dit_ms"]   # the ceiling
     res["explicit_over_latent_dit_per_chunk"] = res["explicit_fast_per_chunk_ms"] / res["latent_dit_per_chunk_ms"]
     res["n_calls"] = n_calls
     return res

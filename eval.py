@@ -497,8 +497,15 @@ def md_table(header, rows):
 
 
 def machine_line():
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+    """The CPU (with its family and model, and the vector units torch uses: two "AMD EPYC" of other generations round
+    floats apart, so the same seed trains to slightly other numbers), the cores, torch, python and the date."""
+    cpu = platform.processor()
+    if os.path.exists("/proc/cpuinfo"):
+        info = dict(line.split(":", 1) for line in open("/proc/cpuinfo").read().split("\n\n")[0].splitlines()
+                    if ":" in line)
+        info = {k.strip(): v.strip() for k, v in info.items()}
+        cpu = (f"{info.get('model name', cpu)} (family {info.get('cpu family', '?')}, model {info.get('model', '?')}, "
+               f"{torch.backends.cpu.get_cpu_capability()})")
     return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} with {torch.get_num_threads()} "
             f"thread{'s' * (torch.get_num_threads() != 1)}, "
             f"python {platform.python_version()}, {time.strftime('%Y-%m-%d')}")

@@ -125,6 +125,7 @@ def test_fast_is_dct_of_the_chunk_frequency_major():
     tok = FastTokenizer(scale=10, max_vocab=1).fit(expert_like_chunks(5, seed=0))
     H, D = 8, 4
     chunk = tok.normalize(expert_like_chunks(1, seed=3)[0])
+    assert chunk.shape == (H, D)
     n = np.arange(H)
     C = np.array([np.cos(np.pi * (2 * n + 1) * k / (2 * H)) for k in range(H)]) * np.sqrt(2 / H)
     C[0] /= np.sqrt(2)
