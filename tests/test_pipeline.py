@@ -144,6 +144,32 @@ def test_policy_computes_the_instruction_film_and_the_dit_taus_once_and_acts_as_
             assert not torch.equal(policy.query(obs)["actions"], cached["actions"])
 
 
+def test_the_free_dit_of_the_ratio_ceiling_runs_every_vlm_pass_and_skips_only_the_dit(quick_root, monkeypatch):
+    """diagnostics.FreeDiT (bench_model's latent_free_dit, the ceiling of the latency ratio): the latent chunk with
+    it makes the same VLM passes and gives the DiT the same condition as with the real DiT; its chunk is the noise."""
+    import diagnostics
+    import sim
+    import model as M
+    env = sim.PickPlaceEnv("single")
+    obs, info = env.reset(seed=ev.data.EVAL_SEED_START)
+    env.close()
+    policy = ev.Policy(os.path.join(quick_root, "runs", "stage3", "ckpt.pt"), mode="latent")
+    policy.reset(info["instruction"])
+    policy.noise_scale = 1.0
+    passes, conds = [], []
+    run, condition = M.Generator._run, M.Generator.condition     # every VLM pass, and how many positions it takes
+    monkeypatch.setattr(M.Generator, "_run", lambda g, x, types: passes.append(x.shape[1]) or run(g, x, types))
+    monkeypatch.setattr(M.Generator, "condition", lambda g: conds.append(condition(g)) or conds[-1])
+    outs = []
+    for dit in (policy.dit, diagnostics.FreeDiT()):
+        policy.dit, policy.gen = dit, torch.Generator().manual_seed(3)
+        outs.append(policy.query(obs))
+    assert len(passes) >= 2 and passes[:len(passes) // 2] == passes[len(passes) // 2:]
+    assert len(conds) == 2 and torch.equal(conds[0][0], conds[1][0])
+    noise = torch.randn(1, policy.dcfg["horizon"], 4, generator=torch.Generator().manual_seed(3))[0]
+    assert torch.equal(outs[1]["actions"], noise) and not torch.equal(outs[0]["actions"], noise)
+
+
 def test_takeover_data_from_a_trained_policy_load_as_a_dataset(quick_root, tmp_path):
     out = str(tmp_path / "takeover.npz")
     ev.main(["--takeover", out, "--ckpt", os.path.join(quick_root, "runs", "stage3", "ckpt.pt"), "--episodes", "2"])
