@@ -501,9 +501,8 @@ def machine_line():
     floats apart, so the same seed trains to slightly other numbers), the cores, torch, python and the date."""
     cpu = platform.processor()
     if os.path.exists("/proc/cpuinfo"):
-        info = dict(line.split(":", 1) for line in open("/proc/cpuinfo").read().split("\n\n")[0].splitlines()
-                    if ":" in line)
-        info = {k.strip(): v.strip() for k, v in info.items()}
+        first_cpu = open("/proc/cpuinfo").read().split("\n\n")[0].splitlines()
+        info = {k.strip(): v.strip() for k, v in (line.split(":", 1) for line in first_cpu if ":" in line)}
         cpu = (f"{info.get('model name', cpu)} (family {info.get('cpu family', '?')}, model {info.get('model', '?')}, "
                f"{torch.backends.cpu.get_cpu_capability()})")
     return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} with {torch.get_num_threads()} "
