@@ -849,6 +849,26 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
+def optimizer_step_ms(params, n):
+    """Median ms of one AdamW step over copies of `params` with random gradients: fused (one kernel for all of them,
+    as stage1_explicit.make_optimizer builds it) and the loop over the parameters that torch takes on a CPU by default,
+    the two interleaved round by round."""
+    opts = {}
+    for fused in (True, False):
+        copies = [p.detach().clone().requires_grad_() for p in params]
+        for c in copies:
+            c.grad = torch.randn_like(c) * 1e-3
+        opts["fused" if fused else "loop"] = torch.optim.AdamW(copies, lr=1e-3, weight_decay=0.01, fused=fused)
+    times = {name: [] for name in opts}
+    for r in range(n + 1):
+        for name, opt in opts.items():
+            t0 = time.perf_counter()
+            opt.step()
+            if r:                                              # round 0 is the warm-up
+                times[name].append(1000 * (time.perf_counter() - t0))
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
 class FreeDiT:
     """A stand-in action expert that costs nothing: its "chunk" is the noise it is given. generate(dit=FreeDiT())
     times everything of the latent + DiT chunk but the DiT (the VLM passes, the condition, the noise), so
@@ -859,8 +879,8 @@ class FreeDiT:
 
 
 def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_steps=1):
-    """Forward+backward of a Stage I and a Stage II (k = 3) batch, the parts of one action chunk, and one action chunk
-    per inference mode (the modes interleaved, call by call, on the same observation).
+    """Forward+backward of a Stage I and a Stage II (k = 3) batch, the AdamW step of a Stage III run (fused and as a
+    loop), the parts of one action chunk, and one action chunk per inference mode (the modes interleaved, call by call, on the same observation).
     The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
     and FAST decoding for its mean FAST length: the real token counts of a trained model. flow_steps: the DiT's
     Euler steps per chunk (eval.FLOW_STEPS, what Policy takes). Like eval.Policy, the modes get the instruction's FiLM
@@ -886,6 +906,8 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
             (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
         res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
     res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
+    steps = optimizer_step_ms([*model.parameters(), *dit.parameters()], 5 * n)    # what a Stage III step updates
+    res.update({f"adamw_step_{name}_ms": v for name, v in steps.items()})
     ds1 = data.SequenceDataset(raw, tok, fast, mode="stage1")
     b = ds1.batch(np.arange(min(256, len(ds1))))
     n_cot = int(b["cot_mask"].sum(1).float().mean()) - 1      # minus the end-of-CoT <img_next> target

@@ -19,6 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless by default; must be set be
 
 import argparse
 import dataclasses
+import math
 import platform
 import struct
 import sys
@@ -155,16 +156,19 @@ def _check_holdout(holdout):
 
 def _sample_layout(rng, radii, footprints):
     """Random xy centres inside TABLE_XY, at least r_i + r_j + 1 cm apart (room for the open fingers)."""
+    # rng.uniform(low, high) draws low + (high - low) * rng.random(): the same numbers, without uniform's checks of
+    # its bounds, and the test in plain floats (about a hundred tries per layout)
+    bounds = [(-TABLE_XY + fp, (TABLE_XY - fp) - (-TABLE_XY + fp)) for fp in footprints]
     for _ in range(1000):
         xy = []
-        for r, fp in zip(radii, footprints):
+        for r, (low, span) in zip(radii, bounds):
             for _ in range(50):
-                p = rng.uniform(-TABLE_XY + fp, TABLE_XY - fp)
-                if all(np.hypot(*(p - q)) > r + rq + 0.01 for q, rq in zip(xy, radii)):
-                    xy.append(p)
+                x, y = (low + span * rng.random(2)).tolist()
+                if all(math.hypot(x - qx, y - qy) > r + rq + 0.01 for (qx, qy), rq in zip(xy, radii)):
+                    xy.append((x, y))
                     break
         if len(xy) == len(radii):
-            return xy
+            return [np.array(p) for p in xy]
     raise RuntimeError("could not place the objects without overlap")
 
 
@@ -610,9 +614,14 @@ def bench(n_steps=3000):
     t0 = time.perf_counter()
     for _ in range(1000):
         env.render()
+    render_ms = time.perf_counter() - t0
+    rng, t0 = np.random.default_rng(0), time.perf_counter()
+    for _ in range(1000):              # what every fresh grounding scene of Stages I-III draws first
+        sample_task(rng, "long")
     print(f"{n_steps} env steps of the expert (image {env.image_size}x{env.image_size}, {N_SUBSTEPS} x "
           f"{TIMESTEP * 1000:.0f} ms physics per step, {seed} resets included), 1 core: {n_steps / total:.0f} steps/s; "
-          f"the render alone {time.perf_counter() - t0:.2f} ms/frame")
+          f"the render alone {render_ms:.2f} ms/frame; a `long` task drawn (sample_task) "
+          f"{time.perf_counter() - t0:.2f} ms")
 
 
 def save_png(path, img):
