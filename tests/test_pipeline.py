@@ -332,3 +332,17 @@ def test_the_modules_import_each_other_without_a_circle_and_model_imports_none()
         return seen
     circles = sorted(m for m in graph if m in reach(m))
     assert not circles, {m: sorted(graph[m]) for m in circles}
+
+
+def test_the_readme_keeps_the_markers_that_the_pipeline_writes_its_results_between(tmp_path):
+    """A README edit once dropped the start marker, and `eval.py --pipeline` then left the results block as it was
+    (it says so and goes on). The repo's README has each marker once, in order, and update_readme fills what lies
+    between them and nothing else."""
+    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    assert readme.count(P.README_START) == 1 and readme.count(P.README_END) == 1
+    assert readme.index(P.README_START) < readme.index(P.README_END)
+    path = tmp_path / "README.md"
+    path.write_text(f"before\n{P.README_START}\nold\n{P.README_END}\nafter\n")
+    P.update_readme(str(path), "# title\n\nWritten by\n\n## Training\nnew ![r](rollouts.png)\n")
+    assert path.read_text() == (f"before\n{P.README_START}\nWritten by\n\n### Training\nnew ![r](results/rollouts.png)"
+                                f"\n{P.README_END}\nafter\n")
