@@ -156,8 +156,9 @@ def _check_holdout(holdout):
 
 def _sample_layout(rng, radii, footprints):
     """Random xy centres inside TABLE_XY, at least r_i + r_j + 1 cm apart (room for the open fingers)."""
-    # rng.uniform(low, high) draws low + (high - low) * rng.random(): the same numbers, without uniform's checks of
-    # its bounds, and the test in plain floats (about a hundred tries per layout)
+    # rng.uniform(low, high) draws low + (high - low) * rng.random(): the same numbers (the span is high - low, as
+    # uniform computes it), without uniform's checks of its bounds, and the test in plain floats (about a hundred
+    # tries per layout)
     bounds = [(-TABLE_XY + fp, (TABLE_XY - fp) - (-TABLE_XY + fp)) for fp in footprints]
     for _ in range(1000):
         xy = []

@@ -261,7 +261,7 @@ def cosine_lr(step, total, warmup):
 
 def make_optimizer(groups, weight_decay):
     """AdamW over parameter groups [(params, peak_lr), ...]; each group remembers its peak as 'base_lr'. fused: one
-    kernel for all the parameters instead of a loop over them (2.4 ms a step against 12.8 on 2 CPU cores)."""
+    kernel for all the parameters instead of torch's loop over them on a CPU (eval.py --bench-model times both)."""
     return torch.optim.AdamW([{"params": [p for p in ps if p.requires_grad], "lr": lr, "base_lr": lr}
                               for ps, lr in groups], weight_decay=weight_decay, fused=True)
 

@@ -127,7 +127,6 @@ def test_objects_do_not_overlap(long_env):
                 assert np.linalg.norm(xy[a] - xy[b]) > min_gap, (seed, a, b)
 
 
-
 def test_the_layout_sampler_draws_what_rng_uniform_and_np_hypot_would():
     """sim._sample_layout is written for speed; its layouts, and so every recorded dataset, must stay those of the
     plain rule: each centre rng.uniform inside the table, kept if np.hypot to every earlier one is far enough."""
@@ -146,7 +145,8 @@ def test_the_layout_sampler_draws_what_rng_uniform_and_np_hypot_would():
         radii, footprints = [0.09] * 2 + [0.045] * (n - 2), [0.08] * 2 + [0.03] * (n - 2)
         a, b = np.random.default_rng(n), np.random.default_rng(n)
         for _ in range(300):
-            assert np.array_equal(np.array(plain(a, radii, footprints)), np.array(sim._sample_layout(b, radii, footprints)))
+            want, got = plain(a, radii, footprints), sim._sample_layout(b, radii, footprints)
+            assert np.array_equal(np.array(want), np.array(got))
         assert a.random() == b.random()          # and the generator is left where the plain rule leaves it
 
 
