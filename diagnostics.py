@@ -18,6 +18,7 @@ commands are eval.py's:
     python eval.py --layout-bias                                   # is the target container the central one?
 """
 import collections
+import functools
 import glob
 import json
 import os
@@ -809,6 +810,19 @@ def _median_ms(fn, n):
     return float(np.median(times))
 
 
+def _interleaved_ms(fns, n):
+    """{name: fn} -> {name: [ms of each of n calls]}, the fns taking turns call by call after one warm-up round, so that
+    a busy machine slows all of them alike."""
+    times = {name: [] for name in fns}
+    for r in range(n + 1):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            if r:                                              # round 0 is the warm-up
+                times[name].append(1000 * (time.perf_counter() - t0))
+    return times
+
+
 def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     """What one action chunk at batch 1 is made of: median ms per part over `rounds` rounds (after a warm-up), every
     part timed once per round so that a busy machine slows all of them alike. The parts that eval.Policy computes
@@ -859,13 +873,7 @@ def optimizer_step_ms(params, n):
         for c in copies:
             c.grad = torch.randn_like(c) * 1e-3
         opts["fused" if fused else "loop"] = torch.optim.AdamW(copies, lr=1e-3, weight_decay=0.01, fused=fused)
-    times = {name: [] for name in opts}
-    for r in range(n + 1):
-        for name, opt in opts.items():
-            t0 = time.perf_counter()
-            opt.step()
-            if r:                                              # round 0 is the warm-up
-                times[name].append(1000 * (time.perf_counter() - t0))
+    times = _interleaved_ms({name: opt.step for name, opt in opts.items()}, n)
     return {name: float(np.median(t)) for name, t in times.items()}
 
 
@@ -928,13 +936,8 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
              "latent_free_dit": dict(mode="latent", dit=FreeDiT(), films=films),
              "latent_dit_per_chunk": dict(mode="latent", dit=dit),
              "explicit_fast_per_chunk": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
-    times = {name: [] for name in modes}
-    for i in range(n_calls + 1):
-        for name, kw in modes.items():
-            t0 = time.perf_counter()
-            generate(model, tok, image, state, prompt, **kw)
-            if i:                                              # call 0 is the warm-up
-                times[name].append(1000 * (time.perf_counter() - t0))
+    times = _interleaved_ms({name: functools.partial(generate, model, tok, image, state, prompt, **kw)
+                             for name, kw in modes.items()}, n_calls)
     for name, t in times.items():
         res[f"{name}_ms"], res[f"{name}_p90_ms"] = float(np.median(t)), float(np.percentile(t, 90))
     res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]
