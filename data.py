@@ -560,10 +560,20 @@ def part_texts(d):
 QUESTIONS = ("where is the {}", "find the {}")
 QA_SEED_START = 500_000     # fresh grounding scenes: training seeds, far from the demos' and below the evaluation's
 QA_BLOCK = 50_000           # scenes per block of seeds (Stage I's 3000 steps use 12,000)
-QA_STAGE2_BLOCK = 5         # Stage I: blocks 0.., Stage II: 5.., Stage III: 8.. (one per torchrun process)
+QA_STAGE2_BLOCK = 5         # Stage I: blocks 0.., Stage II: 5.., Stage III: 8 and 9 (shared by its torchrun processes)
 QA_STAGE3_BLOCK = 8
+QA_STAGE3_BLOCKS = (EVAL_SEED_START - QA_SEED_START) // QA_BLOCK - QA_STAGE3_BLOCK   # 2: the seeds up to the evaluation's
 THING_NAMES = [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES] + \
               [f"{c} {k}" for c in sim.CONTAINER_COLOURS for k in sim.KINDS]
+
+def stage3_blocks(rank, world_size):
+    """(first block, blocks) of Stage III's fresh scenes for one torchrun process: QA_STAGE3_BLOCKS blocks of seeds,
+    split evenly over the processes (one process: both, 100,000 scenes)."""
+    blocks = QA_STAGE3_BLOCKS // world_size
+    if blocks == 0:
+        raise SystemExit(f"Stage III draws its fresh scenes from {QA_STAGE3_BLOCKS} blocks of seeds, one per process "
+                         f"at most: run it on {QA_STAGE3_BLOCKS} processes or fewer, not {world_size}")
+    return QA_STAGE3_BLOCK + rank * blocks, blocks
 
 
 class GroundingQuestions:
@@ -576,7 +586,7 @@ class GroundingQuestions:
     itself, not only a question, is grounded where the gripper tells nothing."""
 
     def __init__(self, tok, block=0, seed=0, horizon=HORIZON, task=False, place_box=False, placed=0.0, pairs=0.0,
-                 memory_prompt=False, skip=0):
+                 memory_prompt=False, skip=0, blocks=1):
         """block: which QA_BLOCK seeds to draw scenes from (Stage I rank r: block r, Stage II: QA_STAGE2_BLOCK + r),
         so that no two users of the questions see the same scenes; seed: the choice of questions.
         task: the first sample of every scene is the scene's own task (see above), the rest are questions.
@@ -589,13 +599,15 @@ class GroundingQuestions:
         memory_prompt: a task sample's prompt says that the hand has let go of one thing once the first target is
         placed (prompt_text), as the demonstrations' prompts do for a --memory-prompt model.
         skip: the scenes of the block that a run has drawn already (a resumed run: its checkpoint's qa_scenes), so
-        that it goes on with scenes it has not seen; `drawn` counts them, skip included."""
+        that it goes on with scenes it has not seen; `drawn` counts them, skip included.
+        blocks: how many blocks of seeds from `block` on are this user's (Stage III: data.stage3_blocks)."""
         self.tok, self.horizon, self.task, self.place_box = tok, horizon, task, place_box
         self.memory_prompt = memory_prompt
         self.placed, self.pairs = placed, pairs
         self.envs = {s: sim.PickPlaceEnv(suite=s, holdout=sim.HOLDOUT, split="train") for s in ("single", "long")}
         self.rng = np.random.default_rng([block, seed, 11])
         self.first_seed = QA_SEED_START + QA_BLOCK * block
+        self.span = QA_BLOCK * blocks
         self.next_seed = self.first_seed + skip
 
     @property
@@ -609,10 +621,10 @@ class GroundingQuestions:
         and everything else unmoved: two task samples, one naming the first target and one the second, that only
         the first target's place tells apart (a minimal pair); the questions are about the placed scene."""
         env = self.envs["long" if placed or pair else "single" if self.rng.random() < 0.5 else "long"]
-        assert self.next_seed < EVAL_SEED_START
-        if self.next_seed >= self.first_seed + QA_BLOCK:   # the next block is another stage's or process's scenes
-            raise RuntimeError(f"the grounding questions have drawn all {QA_BLOCK} scenes of their block of seeds "
+        if self.next_seed >= self.first_seed + self.span:   # the next block is another stage's or process's scenes
+            raise RuntimeError(f"the grounding questions have drawn all {self.span} scenes of their blocks of seeds "
                                f"(many resumes?): train fewer steps, or start a fresh run")
+        assert self.next_seed < EVAL_SEED_START
         info = env.reset_world(seed=self.next_seed)     # it renders once things are where they go
         self.next_seed += 1
         task = info["task"]

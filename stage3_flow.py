@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 import data
 import sim
@@ -145,6 +146,10 @@ class Args(TrainArgs):
     L_cot on the same sequences and VLM pass joins the loss, so that the VLM goes on writing that CoT: with the flow
     loss alone it forgot it, and decoded 100 tokens of "reach reach ..." (EXPERIMENTS.md, twenty-fourth round; not in
     the paper, which does not say; the other modes write no text, and have no L_cot)"""
+    weight_ema: float = 0.0
+    """also keep an exponential moving average of the VLM's and the DiT's weights, with this decay per step, and write
+    it as a second checkpoint, ckpt_ema.pt, beside ckpt.pt (Polyak averaging, as Diffusion Policy and openpi evaluate
+    their policies; not in the paper; 0: off)"""
     dit_state: str = "full"
     """what the DiT reads of the state: 'full' (GR00T style; measured 4/30 single successes) or 'z_opening' (no x, y,
     as the VLM; 1/30), from the same Stage II model"""
@@ -313,17 +318,18 @@ def main(argv=None):
           f"VLM {sum(p.numel() for p in vlm_params) / 1e6:.2f}M trainable, device {device}")
 
     skip = ck.get("qa_scenes", 0) if args.resume else 0     # the scenes of the block this run has drawn already
-    questions = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start, skip=skip) \
+    block, blocks = data.stage3_blocks(rank(), world_size())
+    questions = data.GroundingQuestions(tok, block=block, blocks=blocks, seed=args.seed + start, skip=skip) \
         if asks else None
 
     # --box-fresh draws its scenes from the same seed block as --qa-batch (the same layouts, other grippers)
-    fresh = data.GroundingQuestions(tok, block=data.QA_STAGE3_BLOCK + rank(), seed=args.seed + start + 1, task=True,
+    fresh = data.GroundingQuestions(tok, block=block, blocks=blocks, seed=args.seed + start + 1, task=True,
                                     place_box=dit_cfg.place_box, memory_prompt=dcfg["memory_prompt"], skip=skip) \
         if args.box_fresh else None
-    if fresh is not None and skip + (args.steps - start) * max(1, args.box_fresh // world_size()) > data.QA_BLOCK:
-        raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than one "
-                         f"block of seeds holds ({data.QA_BLOCK} per process, {skip} of them drawn before a resume): "
-                         f"fewer of them, or more processes")
+    if fresh is not None and skip + (args.steps - start) * max(1, args.box_fresh // world_size()) > fresh.span:
+        raise SystemExit(f"--box-fresh {args.box_fresh} x {args.steps - start} steps needs more fresh scenes than "
+                         f"Stage III's seeds hold ({fresh.span} per process, {skip} of them drawn before a resume): "
+                         f"fewer of them, or fewer steps")
     tail = data.fresh_tail(tok, mode, dcfg["img_next"]) if args.box_fresh else None
     cam = None
     if args.place_shift:
@@ -383,15 +389,30 @@ def main(argv=None):
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 
+    if not 0 <= args.weight_ema < 1:
+        raise SystemExit(f"--weight-ema {args.weight_ema}: a decay in [0, 1) (0: off)")
+    if args.weight_ema and args.resume:
+        raise SystemExit("--weight-ema starts its average with the run: train without --resume")
+    averages = [AveragedModel(m, multi_avg_fn=get_ema_multi_avg_fn(args.weight_ema)) for m in (model, dit)] \
+        if args.weight_ema else []
+
+    def update_averages(step):
+        for avg, m in zip(averages, (model, dit)):
+            avg.update_parameters(m)
+
     progress = Progress(args.out, args.steps, args.log_every, start, "stage3 ")
     model.train(not args.freeze_vlm)
     dit.train()
-    train_steps(opt, loss_fn, [model, dit], args.steps, args, progress, start=start)   # frozen VLM: DDP skips it
-    save_on_rank0(ckpt_path, "stage3", model=model.state_dict(), model_config=asdict(model.cfg),
-                  dit=dit.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
-                  data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
-                  metrics=progress.last, optimizer=opt.state_dict(), qa_scenes=scenes_drawn(questions, fresh))
-    print(f"stage3: saved {ckpt_path} at step {args.steps}")
+    train_steps(opt, loss_fn, [model, dit], args.steps, args, progress, start=start,    # frozen VLM: DDP skips it
+                after_step=update_averages if averages else None)
+    weights = [("ckpt.pt", model, dit)] + ([("ckpt_ema.pt", *(a.module for a in averages))] if averages else [])
+    for name, vlm, expert in weights:
+        path = os.path.join(args.out, name)
+        save_on_rank0(path, "stage3", model=vlm.state_dict(), model_config=asdict(model.cfg),
+                      dit=expert.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
+                      data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
+                      metrics=progress.last, optimizer=opt.state_dict(), qa_scenes=scenes_drawn(questions, fresh))
+        print(f"stage3: saved {path} at step {args.steps}")
     return progress.last
 
 

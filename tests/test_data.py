@@ -523,9 +523,31 @@ def test_grounding_questions_ask_about_every_kind_of_thing_with_its_true_box(sin
     # each block of seeds is one user's: a run that has drawn all of its block stops instead of taking the next one's
     last = data.GroundingQuestions(tok, seed=0, skip=data.QA_BLOCK - 1)
     last.batch(1, per_scene=1)
-    with pytest.raises(RuntimeError, match="all 50000 scenes of their block"):
+    with pytest.raises(RuntimeError, match="all 50000 scenes of their blocks"):
         last.batch(1, per_scene=1)
     assert len(tok.encode("where is the red cube")) == 5                        # the question words are in the vocab
+
+
+def test_stage3_shares_the_last_two_blocks_of_training_seeds_among_its_processes(single):
+    """Stage III's fresh scenes: one process draws from blocks 8 and 9 (100,000 scenes, enough for 15,000 steps of 4),
+    two processes one block each, and no process ever reaches the evaluation seeds; three processes are refused."""
+    tok, _ = data.build_tokenizers(single)
+    assert data.stage3_blocks(0, 1) == (data.QA_STAGE3_BLOCK, 2)
+    assert [data.stage3_blocks(r, 2) for r in (0, 1)] == [(data.QA_STAGE3_BLOCK, 1), (data.QA_STAGE3_BLOCK + 1, 1)]
+    for world in (1, 2):
+        spans = []
+        for r in range(world):
+            block, blocks = data.stage3_blocks(r, world)
+            g = data.GroundingQuestions(tok, block=block, blocks=blocks, seed=0, skip=blocks * data.QA_BLOCK - 1)
+            g.batch(1, per_scene=1)                      # the last scene of its blocks is its own, below the evaluation's
+            spans.append((g.first_seed, g.next_seed))
+            assert g.next_seed <= data.EVAL_SEED_START
+            with pytest.raises(RuntimeError, match=f"all {blocks * data.QA_BLOCK} scenes"):
+                g.batch(1, per_scene=1)
+        assert spans[0][0] == data.QA_SEED_START + data.QA_STAGE3_BLOCK * data.QA_BLOCK
+        assert spans[-1][1] == data.EVAL_SEED_START and all(a[1] == b[0] for a, b in zip(spans, spans[1:]))
+    with pytest.raises(SystemExit, match="2 processes or fewer, not 3"):
+        data.stage3_blocks(0, 3)
 
 
 def test_grounding_task_samples_ground_the_instruction_itself_with_the_gripper_anywhere(single):

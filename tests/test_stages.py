@@ -248,6 +248,28 @@ def test_stage3_vlm_layers_trains_only_the_top_blocks_of_the_vlm(sim_dataset, st
         stage3_flow.main(["--data", sim_dataset, "--init", init, "--out", out, "--steps", "1", "--vlm-layers", "9"])
 
 
+def test_stage3_weight_ema_writes_the_moving_average_of_the_weights_beside_the_last_ones(sim_dataset, stage2_run,
+                                                                                           tmp_path):
+    """--weight-ema d: ckpt_ema.pt holds d * (the average so far) + (1 - d) * (the weights after each step), started at
+    the first step's weights, for the VLM and the DiT; ckpt.pt keeps the last weights."""
+    run = ["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--batch-size", "4", "--lr", "1e-2",
+           "--dit-d-model", "32", "--dit-layers", "2", "--box-fresh", "0", "--weight-ema", "0.25"]
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    stage3_flow.main(run + ["--out", one, "--steps", "1"])     # step 0 is the same in both runs (seed, batch, lr)
+    stage3_flow.main(run + ["--out", two, "--steps", "2"])
+    w1, w2, avg = (load_checkpoint(p, "stage3") for p in (os.path.join(one, "ckpt.pt"), os.path.join(two, "ckpt.pt"),
+                                                           os.path.join(two, "ckpt_ema.pt")))
+    assert torch.equal(load_checkpoint(os.path.join(one, "ckpt_ema.pt"))["dit"]["out.weight"], w1["dit"]["out.weight"])
+    for part in ("model", "dit"):
+        moved = [k for k in w1[part] if not torch.equal(w1[part][k], w2[part][k])]
+        assert len(moved) > 10, part
+        for k in w1[part]:
+            torch.testing.assert_close(avg[part][k], 0.25 * w1[part][k] + 0.75 * w2[part][k])
+    assert avg["dit_config"] == w2["dit_config"] and avg["step"] == 2
+    with pytest.raises(SystemExit, match="--weight-ema 1.0"):
+        stage3_flow.main(run + ["--out", str(tmp_path / "bad"), "--steps", "1", "--weight-ema", "1"])
+
+
 def test_stage3_oracle_boxes_is_a_diagnostic_that_reads_the_true_boxes(sim_dataset, stage2_run, tmp_path):
     """--oracle-boxes: the DiT reads the true boxes of the current target and the container as 8 more state numbers.
     The policy refuses to act without them, eval.rollout hands them over, and the chunk depends on them."""
