@@ -419,8 +419,8 @@ def test_stage3_box_teacher_and_fresh_scenes_train_the_readout_and_hand_the_dit_
     seen["boxes"].clear()
     stage3_flow.main(base + ["--out", str(tmp_path / "p"), "--steps", "2", "--box-teacher", "0"])
     assert all(fed is None for _, fed in seen["boxes"])                    # at 0: the readout's own boxes
-    with pytest.raises(SystemExit, match="one block of seeds"):             # fresh scenes never repeat
-        stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--box-fresh", "5", "--steps", "10001"])
+    with pytest.raises(SystemExit, match="than Stage III's seeds hold"):    # fresh scenes never repeat: 100,010 > 100,000
+        stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--box-fresh", "10", "--steps", "10001"])
     seen["boxes"].clear()
     stage3_flow.main(base + ["--out", str(tmp_path / "x"), "--steps", "2", "--no-box-head"])
     assert all(fed is None for _, fed in seen["boxes"]) and len(seen["batches"][-1]["boxes"]) == 8   # both off
