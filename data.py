@@ -566,6 +566,7 @@ QA_STAGE3_BLOCKS = (EVAL_SEED_START - QA_SEED_START) // QA_BLOCK - QA_STAGE3_BLO
 THING_NAMES = [f"{c} {s}" for c in sim.OBJECT_COLOURS for s in sim.SHAPES] + \
               [f"{c} {k}" for c in sim.CONTAINER_COLOURS for k in sim.KINDS]
 
+
 def stage3_blocks(rank, world_size):
     """(first block, blocks) of Stage III's fresh scenes for one torchrun process: QA_STAGE3_BLOCKS blocks of seeds,
     split evenly over the processes (one process: both, 100,000 scenes)."""

@@ -245,6 +245,10 @@ def main(argv=None):
                          "(--oracle-boxes --no-box-head)")
     if not 0 <= args.box_teacher <= 1:
         raise SystemExit(f"--box-teacher {args.box_teacher}: a fraction, in [0, 1]")
+    if not 0 <= args.weight_ema < 1:
+        raise SystemExit(f"--weight-ema {args.weight_ema}: a decay in [0, 1) (0: off)")
+    if args.weight_ema and args.resume:
+        raise SystemExit("--weight-ema starts its average with the run: train without --resume")
     warm = args.resume or args.init_stage == "stage3"      # the VLM and the DiT both come from a Stage III run
     source = ck["source_stage"] if warm else args.init_stage
     model = build_model(ck).to(device)
@@ -389,10 +393,6 @@ def main(argv=None):
         loss = loss + question_loss(model, questions, args, device, terms)
         return loss, {k: v.item() for k, v in terms.items()}
 
-    if not 0 <= args.weight_ema < 1:
-        raise SystemExit(f"--weight-ema {args.weight_ema}: a decay in [0, 1) (0: off)")
-    if args.weight_ema and args.resume:
-        raise SystemExit("--weight-ema starts its average with the run: train without --resume")
     averages = [AveragedModel(m, multi_avg_fn=get_ema_multi_avg_fn(args.weight_ema)) for m in (model, dit)] \
         if args.weight_ema else []
 
