@@ -405,13 +405,15 @@ def main(argv=None):
     dit.train()
     train_steps(opt, loss_fn, [model, dit], args.steps, args, progress, start=start,    # frozen VLM: DDP skips it
                 after_step=update_averages if averages else None)
-    weights = [("ckpt.pt", model, dit)] + ([("ckpt_ema.pt", *(a.module for a in averages))] if averages else [])
-    for name, vlm, expert in weights:
+    # the optimizer state belongs to the last weights, which --resume goes on from: ckpt.pt alone keeps it
+    weights = [("ckpt.pt", model, dit, {"optimizer": opt.state_dict()})] + \
+        ([("ckpt_ema.pt", *(a.module for a in averages), {})] if averages else [])
+    for name, vlm, expert, resumable in weights:
         path = os.path.join(args.out, name)
         save_on_rank0(path, "stage3", model=vlm.state_dict(), model_config=asdict(model.cfg),
                       dit=expert.state_dict(), dit_config=asdict(dit_cfg), **data_parts(tok, fast),
                       data_config=dcfg, source_stage=source, mode=mode, args=asdict(args), step=args.steps,
-                      metrics=progress.last, optimizer=opt.state_dict(), qa_scenes=scenes_drawn(questions, fresh))
+                      metrics=progress.last, qa_scenes=scenes_drawn(questions, fresh), **resumable)
         print(f"stage3: saved {path} at step {args.steps}")
     return progress.last
 
