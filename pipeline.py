@@ -15,6 +15,8 @@ import functools
 import json
 import os
 import re
+import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass, fields
 
@@ -37,9 +39,13 @@ from stage1_explicit import image_reliance
 class Budget:
     single_episodes: int = 2400     # demonstrations (data.py's defaults)
     long_episodes: int = 600
-    s1: int = 3000                  # main run: Stage I steps (the stage scripts' defaults)
+    s1: int = 1500                  # main run: Stage I steps (stage1_explicit.py's default: 3000)
+    b1: int = 32                    # Stage I's global batch, and as many grounding questions a step (its default: 16)
     s2: int = 300                   # Stage II steps per sub-stage
-    s3: int = 12000                 # Stage III steps
+    s3: int = 7500                  # Stage III steps
+    b3: int = 32                    # Stage III's global batch (stage3_flow.py's default: 16)
+    box_fresh3: int = 8             # Stage III's fresh box-readout scenes per step (its default: 4)
+    procs: int = 2                  # torchrun processes of one torch thread for Stages I, III (1: this process)
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
     eval_holdout: int = 50
@@ -53,8 +59,8 @@ class Budget:
     quick: bool = False
 
 
-QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, s2=3, s3=8, eval_single=2, eval_long=1,
-                      eval_holdout=1, eval_modes=1, erank_s1=4, robust_eval=1,
+QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, b1=8, s2=3, s3=8, b3=8, box_fresh3=4, procs=1,
+                      eval_single=2, eval_long=1, eval_holdout=1, eval_modes=1, erank_s1=4, robust_eval=1,
                       latency_calls=3, bbox_eval=2, reliance_samples=16, max_steps=16,
                       quick=True)
 
@@ -77,35 +83,60 @@ class Timer:
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
                keep=False, seed=0):
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
-    threads (None: the stage's default) and training seed `seed`. keep: a stage whose checkpoint is there already,
-    trained to its full step count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
+    threads (None: the stage's default) and training seed `seed`; with B.procs > 1 Stages I and III run under
+    torchrun instead, in B.procs processes of one thread each (run_stage; Stage II gains nothing there: EXPERIMENTS.md,
+    thirty-third round). Stage I takes B.b1 samples and as many grounding questions a step, Stage III B.b3 samples and
+    B.box_fresh3 fresh scenes, unless the flags say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage whose
+    checkpoint is there already, trained to its full step count, is kept instead of trained again (its seconds: None).
+    Returns {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
     train = f"{root}/data/single.npz,{root}/data/long.npz"
-    common = ["--quick"] * B.quick + ["--data", train] + ([] if batch is None else ["--batch-size", str(batch)]) + \
-        ([] if threads is None else ["--threads", str(threads)]) + (["--seed", str(seed)] if seed else [])
+    common = ["--quick"] * B.quick + ["--data", train] + ([] if threads is None else ["--threads", str(threads)]) + \
+        (["--seed", str(seed)] if seed else [])
+    b1 = str(B.b1 if batch is None else batch)
     out = {}
 
-    def stage(name, main, steps, argv):
+    def stage(name, main, steps, argv, procs=1):
         path = f"{runs}/{name}/ckpt.pt"
         if keep and os.path.exists(path) and load_checkpoint(path, name, partial=True)["step"] == steps:
             print(f"{name}: kept {path}, trained to its {steps} steps before", flush=True)
             out[name] = None
             return
         t0 = time.time()
-        main([*common, "--out", f"{runs}/{name}", *argv])
+        run_stage(main, [*common, "--out", f"{runs}/{name}", *argv], procs)
         out[name] = time.time() - t0
 
-    stage("stage1", stage1_explicit.main, s1, ["--steps", str(s1), *flags1])
+    stage("stage1", stage1_explicit.main, s1, ["--steps", str(s1), "--batch-size", b1, "--qa-batch", b1, *flags1],
+          B.procs)
     init, init_stage = f"{runs}/stage1/ckpt.pt", "stage1"
     if flags2 is not None:
         stage("stage2", stage2_curriculum.main, N_THINK * s2,
               ["--init", init, "--steps-per-substage", str(s2), *flags2])
         init, init_stage = f"{runs}/stage2/ckpt.pt", "stage2"
     if flags3 is not None:
-        stage("stage3", stage3_flow.main, s3, ["--init", init, "--init-stage", init_stage, "--steps", str(s3), *flags3])
+        stage("stage3", stage3_flow.main, s3, ["--init", init, "--init-stage", init_stage, "--steps", str(s3),
+                                                "--batch-size", str(B.b3), "--box-fresh", str(B.box_fresh3),
+                                                *flags3], B.procs)
     return out
+
+
+def run_stage(main, argv, procs=1):
+    """A stage script's main(argv) in this process or, with procs > 1, the same script under torchrun (`python -m
+    torch.distributed.run --standalone`) in procs processes of one torch thread each, each with its share of the
+    global batch. On two cores two one-thread processes at a batch of 16 each do about 1.5x the samples per second
+    of one two-thread process at 16 (EXPERIMENTS.md, thirty-second round). A process that fails stops the pipeline."""
+    if procs <= 1:
+        return main(argv)
+    script = sys.modules[main.__module__].__file__
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs), script,
+           *argv, "--threads", "1"]
+    print("$ " + " ".join(["torchrun", *cmd[3:]]), flush=True)
+    done = subprocess.run(cmd, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    if done.returncode:
+        raise SystemExit(f"{os.path.basename(script)} under torchrun exited with code {done.returncode}; its "
+                         "output is above")
 
 
 def pipeline(args):
@@ -170,20 +201,49 @@ def pipeline(args):
 
 def ema_stage1s(root, B, timer, threads=None):
     """The two Stage I models of the effective-rank analysis, with and without the EMA target, at a reduced budget
-    (B.erank_s1 steps, batch 16). Returns {label: checkpoint path}."""
-    base, out = f"{root}/runs/erank", {}
-    for label, sub, flags in (("with EMA (tau_v = 0.99)", "ema", []), ("without EMA (tau_v = 0)", "no_ema",
-                                                                        ["--no-ema"])):
-        timer.run(f"latent analysis: train Stage I {label}", train_main, root, B, f"{base}/{sub}", flags1=flags,
-                  flags3=None, s1=B.erank_s1, batch=16, threads=threads)
-        out[label] = f"{base}/{sub}/stage1/ckpt.pt"
-    return out
+    (B.erank_s1 steps, batch 16); with B.procs > 1 side by side, one process of one torch thread each (each logs to
+    its train.log). Returns {label: checkpoint path}."""
+    base = f"{root}/runs/erank"
+    runs = {"with EMA (tau_v = 0.99)": ("ema", []), "without EMA (tau_v = 0)": ("no_ema", ["--no-ema"])}
+    if B.procs > 1:
+        import stage1_explicit
+        argvs = [["--quick"] * B.quick + ["--data", f"{root}/data/single.npz,{root}/data/long.npz", "--steps",
+                  str(B.erank_s1), "--batch-size", "16", "--out", f"{base}/{sub}/stage1", *flags]
+                 for sub, flags in runs.values()]
+        timer.run("latent analysis: train Stage I with and without EMA, side by side", side_by_side,
+                  stage1_explicit.__file__, argvs)
+    else:
+        for label, (sub, flags) in runs.items():
+            timer.run(f"latent analysis: train Stage I {label}", train_main, root, B, f"{base}/{sub}", flags1=flags,
+                      flags3=None, s1=B.erank_s1, batch=16, threads=threads)
+    return {label: f"{base}/{sub}/stage1/ckpt.pt" for label, (sub, _) in runs.items()}
+
+
+def side_by_side(script, argvs):
+    """script with each argv at once, one process of one torch thread each, each writing its output to train.log in
+    its --out folder; waits for all, and stops the pipeline if one fails. On two cores two one-thread runs do about
+    1.5x the work of one two-thread run after the other (EXPERIMENTS.md, thirty-second round)."""
+    env, running = {**os.environ, "OMP_NUM_THREADS": "1"}, []
+    for argv in argvs:
+        out = argv[argv.index("--out") + 1]
+        os.makedirs(out, exist_ok=True)
+        log = open(f"{out}/train.log", "w")
+        running.append((subprocess.Popen([sys.executable, script, *argv, "--threads", "1"], stdout=log,
+                                         stderr=subprocess.STDOUT, env=env), log))
+        print(f"$ python {os.path.basename(script)} {' '.join(argv)} --threads 1 > {out}/train.log", flush=True)
+    for proc, log in running:
+        proc.wait()
+        log.close()
+    for proc, log in running:
+        if proc.returncode:
+            raise SystemExit(f"{' '.join(proc.args[1:])} exited with code {proc.returncode}: see {log.name}")
 
 
 def trained_stages(runs):
     """{stage: {"step", "metrics"}} of the main run's checkpoints, for the summary's training table."""
     cks = {st: load_checkpoint(f"{runs}/{st}/ckpt.pt", st) for st in STAGES}
-    return {st: {"step": ck["step"], "metrics": ck["metrics"]} for st, ck in cks.items()}
+    return {st: {"step": ck["step"], "batch": ck["args"]["batch_size"], "metrics": ck["metrics"]}
+            for st, ck in cks.items()}
 
 
 def sampler():
@@ -238,8 +298,10 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
                        threads=threads, keep=keep, seed=train_seed)
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
-    out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3},
-           "machine": machine_line(), "train_s": times, "train_seed": train_seed, "layouts": sim.LAYOUT_VERSION,
+    out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3, "b1": B.b1,
+                                        "b3": B.b3, "procs": B.procs},
+           "machine": machine_line() + (f"; stages under torchrun, {B.procs} processes of 1 thread" * (B.procs > 1)),
+           "train_s": times, "train_seed": train_seed, "layouts": sim.LAYOUT_VERSION,
            "results": {}}
     trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
     for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
@@ -287,7 +349,9 @@ def ablation_tables(root):
         second = "nocot" if trained != "nocot" else None    # a variant trained without CoT has no second pair
         cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
         b, t = run["budget"], run["train_s"]
-        steps = {"stage1": b["s1"], "stage2": f"3 x {b['s2']}", "stage3": b["s3"]}
+        b1, b3 = b.get("b1", 16), b.get("b3", 16)     # the runs before the thirty-third round: batch 16
+        steps = {"stage1": f"{b['s1']}" + f" @ {b1}" * (b1 != 16), "stage2": f"3 x {b['s2']}",
+                 "stage3": f"{b['s3']}" + f" @ {b3}" * (b3 != 16)}
         training = " + ".join(f"{steps[st]} ({'kept' if sec is None else f'{sec / 60:.0f}'})"
                               for st, sec in t.items())
         return (*marks, label, trained, *cells, training, run["machine"])
@@ -304,7 +368,7 @@ def ablation_tables(root):
         return [pct(res[f"{mode} {s}"]) if f"{mode} {s}" in res else "not run" for s in ("single", "long")]
     return (md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
                       "single, no CoT at inference", "long, no CoT at inference",
-                      "steps (minutes; kept: trained by an earlier run): I + II + III", "machine"], rows),
+                      "steps (@ global batch where not 16; minutes; kept: trained by an earlier run): I + II + III", "machine"], rows),
             md_table(["setting", "single", "long"],
                      [("train w/o CoT, infer w/o CoT", *cell("no CoT", "nocot")),
                       ("train w/ CoT (LaRA), infer w/o CoT", *cell(LARA_ABL, "nocot")),
@@ -356,10 +420,13 @@ def write_summary(rec, B, root, robust):
     rows = []
     for st, ck in rec["training"].items():
         losses = ", ".join(f"{k} {v:.3f}" for k, v in ck["metrics"].items() if k.startswith("L_"))
-        rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", f"{stage_times[st]:.0f} s",
-                     losses))
-    out += ["## Training (main run, default configs)", "", md_table(["stage", "steps", "wall time", "final losses "
-            "(mean of the last log interval)"], rows), ""]
+        rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", ck.get("batch", "-"),
+                     f"{stage_times[st]:.0f} s", losses))
+    procs = rec["budget"].get("procs", 1)
+    how_run = (f"Stages I and III under torchrun, {procs} processes of 1 torch thread; Stage II in one process of "
+               f"{rec['threads']}" if procs > 1 else f"each stage in one process of {rec['threads']} torch threads")
+    out += [f"## Training (main run: {how_run})", "", md_table(["stage", "steps", "global batch", "wall time",
+            "final losses (mean of the last log interval)"], rows), ""]
     where, rows = {"single": "single", "long": "long", "holdout": "single, held-out combinations"}, []
     for name, r in S.items():
         t = TARGETS.get(name)

@@ -244,6 +244,59 @@ def test_the_pipeline_trains_every_stage_with_its_thread_count(monkeypatch, tmp_
     assert e.value.args == (1,)
 
 
+def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_processes(quick_root, tmp_path,
+                                                                                       monkeypatch):
+    """Budget.procs = 2: Stages I and III are their scripts under torchrun, 2 processes of 1 thread, at the budget's
+    global batches (Stage I with as many grounding questions), which the caller's flags override; Stage II stays in
+    this process. A real Stage I run on the quick data first."""
+    from dataclasses import replace
+    B = replace(P.QUICK_BUDGET, procs=2, b1=32, b3=32, box_fresh3=8)
+    P.train_main(quick_root, B, str(tmp_path / "real"), flags3=None, s1=2, batch=8, threads=2)
+    ck = P.load_checkpoint(str(tmp_path / "real" / "stage1" / "ckpt.pt"), "stage1")
+    lines = [json.loads(line) for line in open(tmp_path / "real" / "stage1" / "metrics.jsonl")]
+    assert ck["step"] == 2 and ck["args"]["threads"] == 1 and {m["world_size"] for m in lines} == {2}
+    assert (ck["args"]["batch_size"], ck["args"]["qa_batch"]) == (8, 8)
+
+    import stage2_curriculum
+    cmds, in_process = [], []
+    monkeypatch.setattr(P.subprocess, "run", lambda cmd, env: cmds.append((cmd, env)) or
+                        P.subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(stage2_curriculum, "main", in_process.append)  # Stage II stays in this process
+    P.train_main(quick_root, B, str(tmp_path / "runs"), flags2=[], flags3=["--box-fresh", "0"], s1=1, s2=1, s3=1)
+    scripts = [os.path.basename(c[c.index("--nproc_per_node") + 2]) for c, _ in cmds]
+    assert scripts == ["stage1_explicit.py", "stage3_flow.py"] and len(in_process) == 1, scripts
+    for cmd, env in cmds:
+        assert cmd[1:6] == ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"], cmd
+        assert cmd[-2:] == ["--threads", "1"] and env["OMP_NUM_THREADS"] == "1"
+    def last(cmd, flag):                                                # argparse takes a flag's last value
+        return cmd[len(cmd) - cmd[::-1].index(flag)]
+    s1, s3 = (c for c, _ in cmds)
+    assert (last(s1, "--batch-size"), last(s1, "--qa-batch")) == ("32", "32") and "--batch-size" not in in_process[0]
+    assert (last(s3, "--batch-size"), last(s3, "--box-fresh")) == ("32", "0"), s3  # the budget's batch, the caller's
+
+    monkeypatch.setattr(P.subprocess, "run", lambda cmd, env: P.subprocess.CompletedProcess(cmd, 1))
+    with pytest.raises(SystemExit, match="stage1_explicit.py under torchrun exited with code 1"):
+        P.train_main(quick_root, B, str(tmp_path / "failed"), flags3=None, s1=1)
+
+
+def test_side_by_side_trains_both_runs_at_once_and_stops_on_a_failed_one(quick_root, tmp_path):
+    """The latent analysis's two Stage I runs with Budget.procs > 1: two one-thread processes at once, each logging
+    to its --out folder; one that fails stops the pipeline and names its log."""
+    import stage1_explicit
+    train = f"{quick_root}/data/single.npz,{quick_root}/data/long.npz"
+    argvs = [["--quick", "--data", train, "--steps", "2", "--out", str(tmp_path / sub), *flags]
+             for sub, flags in (("ema", []), ("no_ema", ["--no-ema"]))]
+    P.side_by_side(stage1_explicit.__file__, argvs)
+    for sub, tau in (("ema", 0.99), ("no_ema", 0.0)):
+        ck = P.load_checkpoint(str(tmp_path / sub / "ckpt.pt"), "stage1")
+        assert ck["step"] == 2 and ck["args"]["threads"] == 1 and (ck["args"]["tau_v"] if ck["args"]["ema"]
+                                                                   else 0.0) == tau
+        assert "stage1 step 2/2" in open(tmp_path / sub / "train.log").read()
+    bad = [argvs[0], ["--quick", "--data", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "bad")]]
+    with pytest.raises(SystemExit, match=r"exited with code \d+: see .*bad/train.log"):
+        P.side_by_side(stage1_explicit.__file__, bad)
+
+
 def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quick_root, tmp_path):
     """eval.py --ablation NAME (here at the quick budget): the variant's own flags (latent visual CoT: no CoT text,
     img_next kept, no curriculum), evaluated on both suites, written to results/ and into the table, and into the
