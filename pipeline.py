@@ -368,7 +368,8 @@ def ablation_tables(root):
         return [pct(res[f"{mode} {s}"]) if f"{mode} {s}" in res else "not run" for s in ("single", "long")]
     return (md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
                       "single, no CoT at inference", "long, no CoT at inference",
-                      "steps (@ global batch where not 16; minutes; kept: trained by an earlier run): I + II + III", "machine"], rows),
+                      "steps (@ global batch where not 16; minutes; kept: trained by an earlier run): I + II + III",
+                      "machine"], rows),
             md_table(["setting", "single", "long"],
                      [("train w/o CoT, infer w/o CoT", *cell("no CoT", "nocot")),
                       ("train w/ CoT (LaRA), infer w/o CoT", *cell(LARA_ABL, "nocot")),
