@@ -8,7 +8,7 @@ than explicit CoT). Every number here is measured by a command of this file on e
 saw (data.EVAL_SEED_START and up). What the model uses, where it looks, its latents and the model benchmark are in
 diagnostics.py; this file runs them from its command line, and pipeline.py runs them in the pipeline.
 
-    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~90 min)
+    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~65 min)
     python eval.py --pipeline --quick      # the same end to end in about 20 seconds (what the smoke test runs)
     python eval.py --ckpt runs/stage3/ckpt.pt --suite single --episodes 100     # one success rate
     python eval.py --latency               # ms per action chunk of every inference mode, same inputs

@@ -3,7 +3,7 @@ ablation at the main run's budget.
 
 eval.py runs it from its command line, which stays the one way in (this file has no command line of its own):
 
-    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~90 min)
+    python eval.py --pipeline              # data, stage 1, 2, 3, every evaluation -> results/summary.md (~65 min)
     python eval.py --pipeline --quick      # the same end to end in about 20 seconds (what the smoke test runs)
     python eval.py --pipeline --summary-only           # the summary and the README's results again, from results/
     python eval.py --ablation "latent visual CoT"      # one CoT-ablation variant at the main run's budget
