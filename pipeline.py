@@ -85,10 +85,10 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
     threads (None: the stage's default) and training seed `seed`; with B.procs > 1 Stages I and III run under
     torchrun instead, in B.procs processes of one thread each (run_stage; Stage II stays in this process: at its batch
-    of 16 two processes were no faster for Stage I, EXPERIMENTS.md, thirty-third round). Stage I takes B.b1 samples and as many grounding questions a step, Stage III B.b3 samples and
-    B.box_fresh3 fresh scenes, unless the flags say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage whose
-    checkpoint is there already, trained to its full step count, is kept instead of trained again (its seconds: None).
-    Returns {stage: seconds}."""
+    of 16 two processes were no faster for Stage I, EXPERIMENTS.md, thirty-third round). Stage I takes B.b1 samples
+    and as many grounding questions a step, Stage III B.b3 samples and B.box_fresh3 fresh scenes, unless the flags
+    say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage whose checkpoint is there already, trained to
+    its full step count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
@@ -223,7 +223,7 @@ def ema_stage1s(root, B, timer, threads=None):
 def side_by_side(script, argvs):
     """script with each argv at once, one process of one torch thread each, each writing its output to train.log in
     its --out folder; waits for all, and stops the pipeline if one fails. On two cores the latent analysis's two
-    Stage I runs took 227 s so against 251 one after the other (EXPERIMENTS.md, thirty-third round)."""
+    Stage I runs took 227 s so, against 251 one after the other (EXPERIMENTS.md, thirty-third round)."""
     env, running = {**os.environ, "OMP_NUM_THREADS": "1"}, []
     for argv in argvs:
         out = argv[argv.index("--out") + 1]
