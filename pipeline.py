@@ -80,6 +80,11 @@ class Timer:
         return out
 
 
+def train_data(root):
+    """The --data of every stage: the two suites' demonstrations that the pipeline collects under root."""
+    return f"{root}/data/single.npz,{root}/data/long.npz"
+
+
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
                keep=False, seed=0):
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
@@ -92,9 +97,8 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
-    train = f"{root}/data/single.npz,{root}/data/long.npz"
-    common = ["--quick"] * B.quick + ["--data", train] + ([] if threads is None else ["--threads", str(threads)]) + \
-        (["--seed", str(seed)] if seed else [])
+    common = ["--quick"] * B.quick + ["--data", train_data(root)] + \
+        ([] if threads is None else ["--threads", str(threads)]) + (["--seed", str(seed)] if seed else [])
     b1 = str(B.b1 if batch is None else batch)
     out = {}
 
@@ -174,7 +178,7 @@ def pipeline(args):
         for qname, fn in perturbations(64).items():
             robust[pname, qname] = clean if qname == "clean" else timer.run(
                 f"robustness: {pname}, {qname}", evaluate, p, "single", B.robust_eval, perturb=fn)
-    train_path = f"{root}/data/single.npz,{root}/data/long.npz"
+    train_path = train_data(root)
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
              for name, ck in ema_stage1s(root, B, timer, args.threads).items()}
     reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
@@ -208,8 +212,8 @@ def ema_stage1s(root, B, timer, threads=None):
     runs = {"with EMA (tau_v = 0.99)": ("ema", []), "without EMA (tau_v = 0)": ("no_ema", ["--no-ema"])}
     if B.procs > 1:
         import stage1_explicit
-        argvs = [["--quick"] * B.quick + ["--data", f"{root}/data/single.npz,{root}/data/long.npz", "--steps",
-                  str(B.erank_s1), "--batch-size", "16", "--out", f"{base}/{sub}/stage1", *flags]
+        argvs = [["--quick"] * B.quick + ["--data", train_data(root), "--steps", str(B.erank_s1), "--batch-size", "16",
+                  "--out", f"{base}/{sub}/stage1", *flags]
                  for sub, flags in runs.values()]
         timer.run("latent analysis: train Stage I with and without EMA, side by side", side_by_side,
                   stage1_explicit.__file__, argvs)
