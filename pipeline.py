@@ -39,13 +39,15 @@ from stage1_explicit import image_reliance
 class Budget:
     single_episodes: int = 2400     # demonstrations (data.py's defaults)
     long_episodes: int = 600
-    s1: int = 1500                  # main run: Stage I steps (stage1_explicit.py's default: 3000)
-    b1: int = 32                    # Stage I's global batch, and as many grounding questions a step (its default: 16)
+    s1: int = 3000                  # main run: Stage I steps (stage1_explicit.py's default)
+    b1: int = 16                    # Stage I's global batch, and as many grounding questions a step (its default)
     s2: int = 300                   # Stage II steps per sub-stage
     s3: int = 7500                  # Stage III steps
     b3: int = 32                    # Stage III's global batch (stage3_flow.py's default: 16)
     box_fresh3: int = 8             # Stage III's fresh box-readout scenes per step (its default: 4)
-    procs: int = 2                  # torchrun processes of one torch thread for Stages I, III (1: this process)
+    procs1: int = 1                 # Stage I's torchrun processes of one torch thread (1: this process)
+    procs3: int = 2                 # Stage III's (Stage II always runs in this process)
+    erank_side_by_side: bool = True # the latent analysis's two Stage I runs at once, one thread each
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
     eval_holdout: int = 50
@@ -59,7 +61,8 @@ class Budget:
     quick: bool = False
 
 
-QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, b1=8, s2=3, s3=8, b3=8, box_fresh3=4, procs=1,
+QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, b1=8, s2=3, s3=8, b3=8, box_fresh3=4, procs3=1,
+                      erank_side_by_side=False,
                       eval_single=2, eval_long=1, eval_holdout=1, eval_modes=1, erank_s1=4, robust_eval=1,
                       latency_calls=3, bbox_eval=2, reliance_samples=16, max_steps=16,
                       quick=True)
@@ -88,12 +91,12 @@ def train_data(root):
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
                keep=False, seed=0):
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
-    threads (None: the stage's default) and training seed `seed`; with B.procs > 1 Stages I and III run under
-    torchrun instead, in B.procs processes of one thread each (run_stage; Stage II stays in this process: at its batch
-    of 16 two processes were no faster for Stage I, EXPERIMENTS.md, thirty-third round). Stage I takes B.b1 samples
-    and as many grounding questions a step, Stage III B.b3 samples and B.box_fresh3 fresh scenes, unless the flags
-    say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage whose checkpoint is there already, trained to
-    its full step count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
+    threads (None: the stage's default) and training seed `seed`; a stage whose B.procs1 or B.procs3 is above 1 runs
+    under torchrun instead, in that many processes of one thread each (run_stage; Stage II always stays in this
+    process). Stage I takes B.b1 samples and as many grounding questions a step, Stage III B.b3 samples and
+    B.box_fresh3 fresh scenes, unless the flags say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage
+    whose checkpoint is there already, trained to its full step count, is kept instead of trained again (its seconds:
+    None). Returns {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
@@ -113,7 +116,7 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
         out[name] = time.time() - t0
 
     stage("stage1", stage1_explicit.main, s1, ["--steps", str(s1), "--batch-size", b1, "--qa-batch", b1, *flags1],
-          B.procs)
+          B.procs1)
     init, init_stage = f"{runs}/stage1/ckpt.pt", "stage1"
     if flags2 is not None:
         stage("stage2", stage2_curriculum.main, N_THINK * s2,
@@ -122,7 +125,7 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
     if flags3 is not None:
         stage("stage3", stage3_flow.main, s3, ["--init", init, "--init-stage", init_stage, "--steps", str(s3),
                                                 "--batch-size", str(B.b3), "--box-fresh", str(B.box_fresh3),
-                                                *flags3], B.procs)
+                                                *flags3], B.procs3)
     return out
 
 
@@ -206,11 +209,11 @@ def pipeline(args):
 
 def ema_stage1s(root, B, timer, threads=None):
     """The two Stage I models of the effective-rank analysis, with and without the EMA target, at a reduced budget
-    (B.erank_s1 steps, batch 16); with B.procs > 1 side by side, one process of one torch thread each (each logs to
-    its train.log). Returns {label: checkpoint path}."""
+    (B.erank_s1 steps, batch 16); with B.erank_side_by_side both at once, one process of one torch thread each (each
+    logs to its train.log). Returns {label: checkpoint path}."""
     base = f"{root}/runs/erank"
     runs = {"with EMA (tau_v = 0.99)": ("ema", []), "without EMA (tau_v = 0)": ("no_ema", ["--no-ema"])}
-    if B.procs > 1:
+    if B.erank_side_by_side:
         import stage1_explicit
         argvs = [["--quick"] * B.quick + ["--data", train_data(root), "--steps", str(B.erank_s1), "--batch-size", "16",
                   "--out", f"{base}/{sub}/stage1", *flags]
@@ -304,8 +307,9 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3, "b1": B.b1,
-                                        "b3": B.b3, "procs": B.procs},
-           "machine": machine_line() + (f"; stages under torchrun, {B.procs} processes of 1 thread" * (B.procs > 1)),
+                                        "b3": B.b3, "procs1": B.procs1, "procs3": B.procs3},
+           "machine": machine_line() + "".join(f"; Stage {st} under torchrun, {n} processes of 1 thread"
+                                               for st, n in (("I", B.procs1), ("III", B.procs3)) if n > 1),
            "train_s": times, "train_seed": train_seed, "layouts": sim.LAYOUT_VERSION,
            "results": {}}
     trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
@@ -428,9 +432,13 @@ def write_summary(rec, B, root, robust):
         losses = ", ".join(f"{k} {v:.3f}" for k, v in ck["metrics"].items() if k.startswith("L_"))
         rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", ck.get("batch", "-"),
                      f"{stage_times[st]:.0f} s", losses))
-    procs = rec["budget"].get("procs", 1)
-    how_run = (f"Stages I and III under torchrun, {procs} processes of 1 torch thread; Stage II in one process of "
-               f"{rec['threads']}" if procs > 1 else f"each stage in one process of {rec['threads']} torch threads")
+    b = rec["budget"]
+    procs = {"I": b.get("procs1", b.get("procs", 1)), "III": b.get("procs3", b.get("procs", 1))}   # "procs": before
+    under = [st for st, n in procs.items() if n > 1]                                             # the 34th round
+    rest = [st for st in ("I", "II", "III") if st not in under]
+    how_run = (f"Stage{'s' * (len(under) > 1)} {' and '.join(under)} under torchrun, {procs[under[0]]} processes "
+               f"of 1 torch thread; Stage{'s' * (len(rest) > 1)} {' and '.join(rest)} in one process of "
+               f"{rec['threads']}" if under else f"each stage in one process of {rec['threads']} torch threads")
     out += [f"## Training (main run: {how_run})", "", md_table(["stage", "steps", "global batch", "wall time",
             "final losses (mean of the last log interval)"], rows), ""]
     where, rows = {"single": "single", "long": "long", "holdout": "single, held-out combinations"}, []
