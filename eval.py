@@ -283,7 +283,8 @@ GRASP_TOL = sim.HOLD_DIST   # "reached": the end effector within 2.5 cm of the t
 LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its resting height
 MARKS = ("reached", "closed on it", "lifted", "success")   # rollout()'s marks ("closed on it": at the first try)
 LONG_MARKS = MARKS[:3] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[3:]   # the same, with two targets
-LONG_CAUSES = ("2nd first", "stacked", "off table", "off table, once held", "idle hand")   # why `long` fails (rollout())
+LONG_CAUSES = ("2nd first", "stacked", "other container", "off table", "off table, once held",
+               "idle hand")   # why `long` fails (rollout())
 IDLE_STEPS, IDLE_RANGE = 40, 0.02   # "idle hand": over the last 40 steps of a failed episode the hand stayed in 2 cm
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
@@ -298,7 +299,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     placed), in LONG_MARKS order, and then
     the causes of failure (LONG_CAUSES), each true if the episode failed and it happened at some step: '2nd first'
     (the second target rose LIFT_Z before the first ever had), 'stacked' (the second, in no finger's grip, lay on
-    the first: its centre STACK_DZ higher and within STACK_DXY in x, y) and 'off table' (a target left the area
+    the first: its centre STACK_DZ higher and within STACK_DXY in x, y), 'other container' (a target lay released,
+    in no finger's touch, in the container the instruction does not name), 'off table' (a target left the area
     where objects are laid out, sim.TABLE_XY, by more than 5 cm: pushed, or a cylinder knocked over that rolled
     away), and of those 'off table, once held' (that target had been between both fingers before: dropped or flung,
     not pushed); 'idle hand' (the hand stayed within IDLE_RANGE in every axis over the last IDLE_STEPS steps:
@@ -311,6 +313,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         policy.reseed(seed)
     targets = env.task.targets
     rest_z = [env.body_pos(n)[2] for n in targets]
+    other = next(n for n in env.task.distractors if env.task.kind(n) in sim.KINDS)    # the container not named
     reached, lifted, placed = [False] * len(targets), [False] * len(targets), False
     second = {"reached 2nd": False, "lifted 2nd": False}     # the second target's marks, after the first is placed
     held = [False] * len(targets)
@@ -352,6 +355,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             causes["2nd first"] |= lifted[1] and not lifted[0]     # lifted marks never reset
             d = env.body_pos(targets[1]) - env.body_pos(targets[0])
             causes["stacked"] |= bool(d[2] > STACK_DZ and np.linalg.norm(d[:2]) < STACK_DXY and not grip[1])
+            causes["other container"] |= any(env.in_container(n, other) and not g for n, g in zip(targets, grip))
             if placed:
                 second["reached 2nd"] |= bool(np.linalg.norm(hand[-1] - env.body_pos(targets[1])) < GRASP_TOL)
                 second["lifted 2nd"] |= bool(env.body_pos(targets[1])[2] > rest_z[1] + LIFT_Z)

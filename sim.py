@@ -402,8 +402,10 @@ class PickPlaceEnv(gym.Env):
 
     # --- success: every target inside the target container's footprint, low, at rest, touched by no finger, and
     # (`long`) put there in the order the instruction names them
-    def in_container(self, name):
-        kind, p, c = self.task.kind(self.task.container), self.body_pos(name), self.body_pos(self.task.container)
+    def in_container(self, name, container=None):
+        """name lies inside `container` (default: the target container), on its base."""
+        container = container or self.task.container
+        kind, p, c = self.task.kind(container), self.body_pos(name), self.body_pos(container)
         d = np.abs(p[:2] - c[:2])
         inside = d.max() < INNER[kind] if kind == "basket" else np.hypot(*d) < INNER[kind]
         return bool(inside and p[2] < c[2] + BASE_TOP[kind] + HALF + 0.01)    # resting on the base, not stacked

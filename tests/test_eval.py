@@ -291,6 +291,12 @@ def test_long_failure_causes_are_told_apart():
     side_by_side = {0: lambda c: c + [0, -0.032, low], 1: lambda c: c + [0, 0.032, low]}
     ok, _, _, _, marks = ev.rollout(_Teleports(env, side_by_side), env, seed)
     assert ok and not any(marks[c] for c in ev.LONG_CAUSES), marks
+    other = {0: lambda c: env.body_pos(env.task.distractors[-1]) + [0, 0, 0.06]}    # dropped into the other container
+    env.reset(seed=seed)
+    assert env.task.kind(env.task.distractors[-1]) in sim.KINDS        # the last distractor: the other container
+    _, _, _, _, marks = ev.rollout(_Teleports(env, other), env, seed)
+    assert marks["other container"] and not marks["stacked"] and not marks["off table"], marks
+    assert not marks["success"] and not marks["placed"], marks
     off_table = {1: lambda c: np.array([sim.TABLE_XY[0] + 0.1, 0, 0.03])}
     _, _, _, _, marks = ev.rollout(_Teleports(env, off_table), env, seed)
     assert marks["off table"] and not marks["off table, once held"], marks      # never in the fingers: pushed
