@@ -459,22 +459,22 @@ def write_summary(rec, B, root, robust):
                      [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in MARKS))
                       for k, r in S.items()]), ""]
     two = [k for k, r in S.items() if "placed" in r["funnel"]]
+    other = all("other container" in S[k]["funnel"] for k in two)      # not in the records of runs before it
+    causes = [c for c in LONG_CAUSES if other or c != "other container"]
     if two:
         out += ["With two targets: placed = the first lay released in the container; then the same marks for the "
                 "second, counted once the first is placed.", "",
                 md_table(["suite", "placed the first", "reached the 2nd", "lifted the 2nd", "success"],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[3:])) for k in two]),
                 "", "Why they fail, failed episodes in which each happened at some step (`eval.rollout`): the second "
-                "target lifted before the first; the second lying on the first, released; a target released in the "
-                "container the instruction does not name; a target pushed or rolled "
-                "more than 5 cm out of the area where objects are laid out; of those, one that had been between both "
-                "fingers before (dropped or flung, not pushed); the hand idle (within 2 cm) over the last 40 steps.",
-                "",
-                md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st", "in the other container",
-                          "a target off the table", "off the table, once held", "idle hand at the end"],
-                         [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" if m in S[k]["funnel"] else "-"
-                                       for m in LONG_CAUSES)) for k in two]),     # "-": a run before the cause
-                ""]
+                "target lifted before the first; the second lying on the first, released; "
+                + "a target released in the container the instruction does not name; " * other +
+                "a target pushed or rolled more than 5 cm out of the area where objects are laid out; of those, one "
+                "that had been between both fingers before (dropped or flung, not pushed); the hand idle (within 2 "
+                "cm) over the last 40 steps.", "",
+                md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st"] + ["in the other container"] *
+                         other + ["a target off the table", "off the table, once held", "idle hand at the end"],
+                         [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in causes)) for k in two]), ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
     out += ["## Inference modes and latency (same checkpoints, same observations, `single`)", "",
             md_table(["mode", "success % [95% CI] (n)", "median ms / chunk", "p90 ms", "vs explicit CoT"],

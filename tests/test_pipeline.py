@@ -35,6 +35,24 @@ def test_quick_pipeline_writes_every_table_and_figure(quick_root):
     assert all(0.0 <= r["rate"] <= 1.0 and r["n"] >= 1 for r in S.values())
 
 
+def test_the_summary_tabulates_why_long_fails_and_reads_records_from_before_a_cause(quick_root, tmp_path):
+    """The causes table has a column per eval.LONG_CAUSES; a summary.json of a run from before 'other container' was
+    counted is written again without that column (and without a column of blanks)."""
+    def causes_table(text):
+        i = text.index("| suite | took the 2nd first")
+        return text[i:text.index("\n\n", i)].splitlines()
+    header, _, row = causes_table(open(os.path.join(quick_root, "results", "summary.md")).read())
+    assert header.count("|") == 2 + len(ev.LONG_CAUSES) and "in the other container" in header
+    rec = json.load(open(os.path.join(quick_root, "results", "summary.json")))
+    long = rec["success"]["long"]
+    assert row.split(" | ")[3] == f"{long['funnel']['other container']}/{long['n']}", row
+    del long["funnel"]["other container"]
+    shutil.copytree(os.path.join(quick_root, "results"), tmp_path / "results")
+    (tmp_path / "results" / "summary.json").write_text(json.dumps(rec))
+    header, _, row = causes_table(ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)]))
+    assert "other container" not in header and header.count("|") == row.count("|") == 2 + len(ev.LONG_CAUSES) - 1
+
+
 def test_eval_of_a_tiny_trained_checkpoint_returns_a_rate(quick_root):
     policy = ev.Policy(os.path.join(quick_root, "runs", "stage3", "ckpt.pt"))
     assert policy.mode == "latent" and policy.dit is not None
