@@ -45,8 +45,9 @@ class Budget:
     s3: int = 7500                  # Stage III steps
     b3: int = 32                    # Stage III's global batch (stage3_flow.py's default: 16)
     box_fresh3: int = 8             # Stage III's fresh box-readout scenes per step (its default: 4)
-    procs1: int = 1                 # Stage I's torchrun processes of one torch thread (1: this process)
-    procs3: int = 2                 # Stage III's (Stage II always runs in this process)
+    procs1: int = 2                 # Stage I's torchrun processes of one torch thread (1: this process)
+    procs2: int = 2                 # Stage II's
+    procs3: int = 2                 # Stage III's
     erank_side_by_side: bool = True # the latent analysis's two Stage I runs at once, one thread each
     eval_single: int = 100          # evaluation episodes
     eval_long: int = 100
@@ -61,8 +62,8 @@ class Budget:
     quick: bool = False
 
 
-QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, b1=8, s2=3, s3=8, b3=8, box_fresh3=4, procs3=1,
-                      erank_side_by_side=False,
+QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, b1=8, s2=3, s3=8, b3=8, box_fresh3=4, procs1=1,
+                      procs2=1, procs3=1, erank_side_by_side=False,
                       eval_single=2, eval_long=1, eval_holdout=1, eval_modes=1, erank_s1=4, robust_eval=1,
                       latency_calls=3, bbox_eval=2, reliance_samples=16, max_steps=16,
                       quick=True)
@@ -91,12 +92,11 @@ def train_data(root):
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
                keep=False, seed=0):
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
-    threads (None: the stage's default) and training seed `seed`; a stage whose B.procs1 or B.procs3 is above 1 runs
-    under torchrun instead, in that many processes of one thread each (run_stage; Stage II always stays in this
-    process). Stage I takes B.b1 samples and as many grounding questions a step, Stage III B.b3 samples and
-    B.box_fresh3 fresh scenes, unless the flags say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage
-    whose checkpoint is there already, trained to its full step count, is kept instead of trained again (its seconds:
-    None). Returns {stage: seconds}."""
+    threads (None: the stage's default) and training seed `seed`; a stage whose B.procs1, B.procs2 or B.procs3 is
+    above 1 runs under torchrun instead, in that many processes of one thread each (run_stage). Stage I takes B.b1
+    samples and as many grounding questions a step, Stage III B.b3 samples and B.box_fresh3 fresh scenes, unless the
+    flags say otherwise (`batch`: Stage I's instead of B.b1). keep: a stage whose checkpoint is there already,
+    trained to its full step count, is kept instead of trained again (its seconds: None). Returns {stage: seconds}."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
@@ -120,7 +120,7 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
     init, init_stage = f"{runs}/stage1/ckpt.pt", "stage1"
     if flags2 is not None:
         stage("stage2", stage2_curriculum.main, N_THINK * s2,
-              ["--init", init, "--steps-per-substage", str(s2), *flags2])
+              ["--init", init, "--steps-per-substage", str(s2), *flags2], B.procs2)
         init, init_stage = f"{runs}/stage2/ckpt.pt", "stage2"
     if flags3 is not None:
         stage("stage3", stage3_flow.main, s3, ["--init", init, "--init-stage", init_stage, "--steps", str(s3),
@@ -132,9 +132,10 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
 def run_stage(main, argv, procs=1):
     """A stage script's main(argv) in this process or, with procs > 1, the same script under torchrun (`python -m
     torch.distributed.run --standalone`) in procs processes of one torch thread each, each with its share of the
-    global batch. On two cores two one-thread processes at 16 samples each do about 1.5x (Stage III) and 1.3x
-    (Stage I) the samples per second of one two-thread process at 16 (EXPERIMENTS.md, thirty-second and thirty-third
-    rounds). A process that fails stops the pipeline."""
+    global batch. Whether that is faster than one two-thread process depends on the CPU and the batch: on a Zen 5
+    EPYC's two cores, at a global batch of 16, a Stage I step took 132 ms against 154 and a Stage II step 118 against
+    135; on a Zen 3 one Stage I took 314 against 283, and 1.3x the samples a second at 32 (EXPERIMENTS.md,
+    thirty-third and thirty-fourth rounds). A process that fails stops the pipeline."""
     if procs <= 1:
         return main(argv)
     script = sys.modules[main.__module__].__file__
@@ -307,9 +308,10 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
     evaluate = functools.partial(success_rate, seed_start=data.EVAL_SEED_START + seed, max_steps=B.max_steps or None,
                                  log_every=25)
     out = {"name": name, "budget": {"s1": B.s1, "s2": B.s2 if f2 is not None else 0, "s3": B.s3, "b1": B.b1,
-                                        "b3": B.b3, "procs1": B.procs1, "procs3": B.procs3},
+                                        "b3": B.b3, "procs1": B.procs1, "procs2": B.procs2, "procs3": B.procs3},
            "machine": machine_line() + "".join(f"; Stage {st} under torchrun, {n} processes of 1 thread"
-                                               for st, n in (("I", B.procs1), ("III", B.procs3)) if n > 1),
+                                               for st, n in (("I", B.procs1), ("II", B.procs2), ("III", B.procs3))
+                                               if n > 1),
            "train_s": times, "train_seed": train_seed, "layouts": sim.LAYOUT_VERSION,
            "results": {}}
     trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
@@ -433,12 +435,16 @@ def write_summary(rec, B, root, robust):
         rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", ck.get("batch", "-"),
                      f"{stage_times[st]:.0f} s", losses))
     b = rec["budget"]
-    procs = {"I": b.get("procs1", b.get("procs", 1)), "III": b.get("procs3", b.get("procs", 1))}   # "procs": before
-    under = [st for st, n in procs.items() if n > 1]                                             # the 34th round
-    rest = [st for st in ("I", "II", "III") if st not in under]
-    how_run = (f"Stage{'s' * (len(under) > 1)} {' and '.join(under)} under torchrun, {procs[under[0]]} processes "
-               f"of 1 torch thread; Stage{'s' * (len(rest) > 1)} {' and '.join(rest)} in one process of "
-               f"{rec['threads']}" if under else f"each stage in one process of {rec['threads']} torch threads")
+    old = b.get("procs", 1)        # before the thirty-fourth round: one "procs" for Stages I and III, Stage II in one
+    procs = {"I": b.get("procs1", old), "II": b.get("procs2", 1), "III": b.get("procs3", old)}
+    under = [st for st, n in procs.items() if n > 1]
+    rest = [st for st in procs if st not in under]
+
+    def stages(sts):            # "Stage I", "Stages I and III", "Stages I, II and III"
+        return f"Stage{'s' * (len(sts) > 1)} " + " and ".join(filter(None, [", ".join(sts[:-1]), sts[-1]]))
+    how_run = "; ".join(([f"{stages(under)} under torchrun, {procs[under[0]]} processes of 1 torch thread"]
+                         if under else []) + ([f"{stages(rest)} in one process of {rec['threads']} torch threads"]
+                                              if rest else []))
     out += [f"## Training (main run: {how_run})", "", md_table(["stage", "steps", "global batch", "wall time",
             "final losses (mean of the last log interval)"], rows), ""]
     where, rows = {"single": "single", "long": "long", "holdout": "single, held-out combinations"}, []

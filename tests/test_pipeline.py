@@ -265,8 +265,8 @@ def test_the_pipeline_trains_every_stage_with_its_thread_count(monkeypatch, tmp_
 def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_processes(quick_root, tmp_path,
                                                                                        monkeypatch):
     """Budget.procs1 = procs3 = 2: Stages I and III are their scripts under torchrun, 2 processes of 1 thread, at the
-    budget's global batches (Stage I with as many grounding questions), which the caller's flags override; Stage II
-    stays in this process, and so does a stage whose procs is 1. A real Stage I run on the quick data first."""
+    budget's global batches (Stage I with as many grounding questions), which the caller's flags override; Stage II,
+    whose procs2 is 1, stays in this process. A real Stage I run on the quick data first."""
     from dataclasses import replace
     B = replace(P.QUICK_BUDGET, procs1=2, procs3=2, b1=32, b3=32, box_fresh3=8)
     P.train_main(quick_root, B, str(tmp_path / "real"), flags3=None, s1=2, batch=8, threads=2)
@@ -276,7 +276,7 @@ def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_pro
     assert (ck["args"]["batch_size"], ck["args"]["qa_batch"]) == (8, 8)
 
     import stage2_curriculum
-    cmds, in_process = [], []
+    cmds, in_process, stage2_main = [], [], stage2_curriculum.main
     monkeypatch.setattr(P.subprocess, "run", lambda cmd, env: cmds.append((cmd, env)) or
                         P.subprocess.CompletedProcess(cmd, 0))
     monkeypatch.setattr(stage2_curriculum, "main", in_process.append)  # Stage II stays in this process
@@ -292,12 +292,14 @@ def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_pro
     assert (last(s1, "--batch-size"), last(s1, "--qa-batch")) == ("32", "32") and "--batch-size" not in in_process[0]
     assert (last(s3, "--batch-size"), last(s3, "--box-fresh")) == ("32", "0"), s3  # the budget's batch, the caller's
 
-    import stage1_explicit                                              # the main budget's split: Stage I here,
-    cmds.clear(), in_process.clear()                                    # Stage III under torchrun
+    import stage1_explicit                                              # each stage its own: Stage I here, Stages
+    cmds.clear(), in_process.clear()                                    # II and III under torchrun
     monkeypatch.setattr(stage1_explicit, "main", in_process.append)
-    P.train_main(quick_root, replace(B, procs1=1), str(tmp_path / "split"), flags2=[], s1=1, s2=1, s3=1)
-    assert [os.path.basename(c[c.index("--nproc_per_node") + 2]) for c, _ in cmds] == ["stage3_flow.py"]
-    assert len(in_process) == 2 and last(in_process[0], "--batch-size") == "32"
+    monkeypatch.setattr(stage2_curriculum, "main", stage2_main)         # run_stage finds its script by its module
+    P.train_main(quick_root, replace(B, procs1=1, procs2=2), str(tmp_path / "split"), flags2=[], s1=1, s2=1, s3=1)
+    assert [os.path.basename(c[c.index("--nproc_per_node") + 2]) for c, _ in cmds] == ["stage2_curriculum.py",
+                                                                                        "stage3_flow.py"]
+    assert len(in_process) == 1 and last(in_process[0], "--batch-size") == "32"
 
     monkeypatch.setattr(P.subprocess, "run", lambda cmd, env: P.subprocess.CompletedProcess(cmd, 1))
     with pytest.raises(SystemExit, match="stage3_flow.py under torchrun exited with code 1"):
