@@ -49,6 +49,7 @@ FORMAT_VERSION = 3          # 2: BBox as location words; 3: the roles laid out i
                             # the last frame's local motion read from the state after it (annotate)
 EVAL_SEED_START = 1_000_000
 TAKEOVER_SEED_START = 200_000    # recovery episodes (eval.py --takeover): training layouts the demos do not use
+FUMBLE_SEED_START = 300_000      # recovery episodes after a botched grasp (data.py --fumble): the same, further on
 HORIZON = 8                # action chunk length H (paper: 8 on LIBERO)
 N_IMG_NEXT = 16            # <img_next> tokens per sequence (paper: 16)
 OPEN_LEVEL = 0.95          # gripper opening at which the gripper counts as open again
@@ -77,13 +78,14 @@ def regenerate_hint(path):
     if "takeover" in name:      # recovery data: a trained policy drives, the expert finishes (eval.py --takeover)
         return f"run python eval.py --takeover {path} --ckpt <the policy's ckpt.pt> --suite {suite} to regenerate it"
     noise = " --dart-noise <the noise it had>" if "dart" in name else ""
+    noise += " --fumble" if "fumble" in name else ""
     return f"run python data.py --suite {suite}{noise} --out {path} to regenerate it"
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # 1. Collection with the scripted expert
 # ----------------------------------------------------------------------------------------------------------------
-def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
+def record_episode(env, seed, noise=0.0, policy=None, takeover=0, fumble=False):
     """One seeded expert episode, recorded per step (the observation before the action). None if it failed.
 
     noise > 0 is DART (Laskey et al. 2017): the env executes the expert's action plus Gaussian noise of that std on
@@ -95,18 +97,28 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     finishing the episode instead of labelling the policy's actions). None if the policy succeeded before.
     The episode's release_start is ReleaseMemory's state (state()) before its first recorded step, after the
     policy's unrecorded part (all zeros without a policy): its memory labels go on from there, a release under way
-    at the takeover included, exactly as one memory over the whole episode would count."""
+    at the takeover included, exactly as one memory over the whole episode would count.
+
+    fumble: the policy is sim.FumblingExpert (one grasp botched, the empty hand raised), which drives until it hands
+    over; the recorded part is how the expert gets out of that state."""
     obs, info = env.reset(seed=seed)
     task, expert, memory = info["task"], sim.ScriptedExpert(env, seed=seed), ReleaseMemory()
+    if fumble:
+        policy, takeover = sim.FumblingExpert(env, seed=seed), env.max_steps
     if policy is not None:
-        policy.reset(info["instruction"])
+        if hasattr(policy, "reset"):
+            policy.reset(info["instruction"])
         for _ in range(takeover):
+            if getattr(policy, "hand_over", False):
+                break
             memory.observe(obs["state"][3])
             a = policy.act(obs)
             memory.command(bool(a[3] > 0))
             obs, _, terminated, truncated, info = env.step(a)
             if terminated or truncated:
                 return None
+        if fumble and not policy.hand_over:
+            return None
         expert.resume()
     rng = np.random.default_rng([seed, 7])
     rec = {k: [] for k in ("images", "states", "actions", "phases", "expert_target", "object_pos", "container_pos",
@@ -138,13 +150,13 @@ def record_episode(env, seed, noise=0.0, policy=None, takeover=0):
     return ep
 
 
-def annotated_episodes(env, seeds, noise=0.0, policy=None, takeover=(0, 0)):
+def annotated_episodes(env, seeds, noise=0.0, policy=None, takeover=(0, 0), fumble=False):
     """record_episode of each seed in env, annotated (None where it failed), then env closed. With a policy, each
     seed's takeover step is drawn from takeover = [low, high). Each reset is complete, so the order does not matter."""
     try:
         for seed in seeds:
             steps = int(np.random.default_rng([seed, 11]).integers(*takeover)) if policy is not None else 0
-            ep = record_episode(env, seed, noise, policy, steps)
+            ep = record_episode(env, seed, noise, policy, steps, fumble)
             if ep is not None:
                 ep.update(annotate_episode(ep))
             yield ep
@@ -152,21 +164,28 @@ def annotated_episodes(env, seeds, noise=0.0, policy=None, takeover=(0, 0)):
         env.close()
 
 
-def collect_seeds(suite, split, noise, seeds):
+def collection_env(suite, split, fumble=False):
+    """The env of a collection; a recovery episode (fumble) gets twice the step limit, so that the expert has its
+    own full budget left after the unrecorded start."""
+    return sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split,
+                            max_steps=2 * sim.MAX_STEPS[suite] if fumble else None)
+
+
+def collect_seeds(suite, split, noise, seeds, fumble=False):
     """The expert's annotated episodes of these seeds (a worker's block in expert_episodes)."""
-    return list(annotated_episodes(sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split), seeds, noise))
+    return list(annotated_episodes(collection_env(suite, split, fumble), seeds, noise, fumble=fumble))
 
 
 SPAWN_MIN = 100     # episodes; 50 `single` ones took 9.5 s in one process and 11.0 s in two, 100 took 13.0 and 11.2
 
 
-def expert_episodes(suite, split, noise, seed_start, workers, block=25):
+def expert_episodes(suite, split, noise, seed_start, workers, block=25, fumble=False):
     """The expert's annotated episodes (None where it failed) of seeds seed_start, seed_start + 1, ... in order,
     computed in blocks of seeds by `workers` processes (spawned, so that no MuJoCo or torch state is shared), a few
     blocks ahead of the reader. Each episode depends on its seed alone, so any number of workers gives the same."""
     if workers <= 1:
-        env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split)
-        yield from annotated_episodes(env, itertools.count(seed_start), noise)
+        yield from annotated_episodes(collection_env(suite, split, fumble), itertools.count(seed_start), noise,
+                                      fumble=fumble)
         return
     pool = multiprocessing.get_context("spawn").Pool(workers)
     starts, pending = itertools.count(seed_start, block), collections.deque()
@@ -174,7 +193,7 @@ def expert_episodes(suite, split, noise, seed_start, workers, block=25):
         while True:
             while len(pending) < 2 * workers:
                 a = next(starts)
-                pending.append(pool.apply_async(collect_seeds, (suite, split, noise, range(a, a + block))))
+                pending.append(pool.apply_async(collect_seeds, (suite, split, noise, range(a, a + block), fumble)))
             yield from pending.popleft().get()
     finally:
         # the blocks in flight finish before the pool closes: Pool.terminate() (what `with Pool()` does on exit)
@@ -189,14 +208,16 @@ def expert_episodes(suite, split, noise, seed_start, workers, block=25):
 
 
 def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose=True, noise=0.0, policy=None,
-            takeover=(0, 0), workers=1):
+            takeover=(0, 0), workers=1, fumble=False):
     """n successful expert episodes from seeds seed_start, seed_start + 1, ..., each annotated (noise: DART), the
     expert's collected by `workers` processes (the same episodes for any number).
     With a policy, each episode is a takeover (record_episode) after a number of policy steps drawn per seed from
-    takeover = [low, high); the episode limit is doubled, so that the expert has its own full budget left."""
+    takeover = [low, high); the episode limit is doubled, so that the expert has its own full budget left.
+    fumble: each episode is a recovery after a botched grasp (record_episode), recorded from the hand-over on."""
     if policy is None:
         # a spawned worker first imports torch and MuJoCo (seconds): below SPAWN_MIN episodes one process is faster
-        stream = expert_episodes(suite, split, noise, seed_start, workers if n_episodes >= SPAWN_MIN else 1)
+        stream = expert_episodes(suite, split, noise, seed_start, workers if n_episodes >= SPAWN_MIN else 1,
+                                 fumble=fumble)
     else:
         env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=2 * sim.MAX_STEPS[suite])
         stream = annotated_episodes(env, itertools.count(seed_start), noise, policy, takeover)
@@ -232,13 +253,15 @@ def gripper_states(opening, close_cmd, ee):
 
     A close command starts "closing"; it becomes "closed" once the opening has stopped falling (the fingers rest on
     the object) and the hand moves on. An open command starts "opening"; it becomes "open" once the opening is back
-    above OPEN_LEVEL and the hand moves on. The hand holds still while the gripper acts (and squeezes), so "moves on"
-    marks the end of the grasp or release. Within one command the state changes once: noise cannot make it flicker.
+    above OPEN_LEVEL and the hand moves on (at once if the fingers were shut on nothing: nothing is released). The
+    hand holds still while the gripper acts (and squeezes), so "moves on" marks the end of the grasp or release.
+    Within one command the state changes once: noise cannot make it flicker.
     """
     T, out, done = len(opening), [], False
     for t in range(T):
         if t == 0 or close_cmd[t] != close_cmd[t - 1]:
-            done = not close_cmd[t] and opening[t] >= OPEN_LEVEL     # already open (as after reset)
+            # already open (as after reset), or shut on nothing (a missed grasp): no release, the reach goes on
+            done = not close_cmd[t] and (opening[t] >= OPEN_LEVEL or opening[t] < HOLD_LEVEL)
         nxt = min(t + 1, T - 1)
         moving = np.abs(ee[nxt] - ee[t]).max() > LOCAL_DEAD_ZONE
         settled = opening[nxt] >= opening[t] - 0.01 if close_cmd[t] else opening[t] >= OPEN_LEVEL
@@ -376,6 +399,8 @@ class ReleaseMemory:
 
     def observe(self, opening):
         self.opening = float(opening)
+        if self.holding and self.opening < HOLD_LEVEL:    # shut on nothing: what slipped out was not let go
+            self.holding = False
         if self.letting_go and self.opening >= OPEN_LEVEL:
             self.count, self.letting_go = self.count + 1, False
         return min(self.count, MAX_MEMORY)
@@ -1037,10 +1062,14 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=None,
                    help=f"successful episodes to keep (default: {DEFAULT_EPISODES['single']} single, "
                         f"{DEFAULT_EPISODES['long']} long)")
-    p.add_argument("--out", default=None, help="dataset file to write (default data/<suite>.npz)")
-    p.add_argument("--seed-start", type=int, default=0, help="first training seed (must stay below EVAL_SEED_START)")
+    p.add_argument("--out", default=None,
+                   help="dataset file to write (default data/<suite>.npz, with --fumble data/<suite>_fumble.npz)")
+    p.add_argument("--seed-start", type=int, default=None, help="first training seed (must stay below EVAL_SEED_START)")
     p.add_argument("--dart-noise", type=float, default=0.0,
                    help="DART: std of the Gaussian noise on the executed motion (the expert's action is recorded)")
+    p.add_argument("--fumble", action="store_true",
+                   help="recovery episodes: one grasp botched by sim.FumblingExpert (unrecorded), then the expert's "
+                        f"way out of it (seeds from {FUMBLE_SEED_START} unless --seed-start says otherwise)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes that run the expert (the same episodes for any number; default: 2, or 1 on one core; "
                         f"one below {SPAWN_MIN} episodes)")
@@ -1053,12 +1082,14 @@ def main(argv=None):
         return fast_report(args.fast_report)
     if args.bench_batch:
         return bench_batch(args.bench_batch)
-    out = args.out or f"data/{args.suite}.npz"
+    out = args.out or f"data/{args.suite}{'_fumble' * args.fumble}.npz"
     t0 = time.time()
     n = args.episodes or DEFAULT_EPISODES[args.suite]
     if args.workers < 1:
         p.error(f"--workers {args.workers}: use 1 or more")
-    episodes = collect(args.suite, n, args.seed_start, args.split, noise=args.dart_noise, workers=args.workers)
+    seed_start = args.seed_start if args.seed_start is not None else FUMBLE_SEED_START if args.fumble else 0
+    episodes = collect(args.suite, n, seed_start, args.split, noise=args.dart_noise, workers=args.workers,
+                       fumble=args.fumble)
     save_dataset(out, episodes, args.suite)
     print(f"wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB); total time {time.time() - t0:.1f}s")
 

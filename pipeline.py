@@ -39,6 +39,8 @@ from stage1_explicit import image_reliance
 class Budget:
     single_episodes: int = 2400     # demonstrations (data.py's defaults)
     long_episodes: int = 600
+    fumble_single: int = 0          # recovery episodes after a botched grasp (data.py --fumble) for Stage III
+    fumble_long: int = 0            # alone (off: 300 + 300 lost 14 and 24 of 200, EXPERIMENTS.md, 35th round)
     s1: int = 3000                  # main run: Stage I steps (stage1_explicit.py's default)
     b1: int = 16                    # Stage I's global batch, and as many grounding questions a step (its default)
     s2: int = 300                   # Stage II steps per sub-stage
@@ -89,6 +91,23 @@ def train_data(root):
     return f"{root}/data/single.npz,{root}/data/long.npz"
 
 
+def recovery_data(root, B):
+    """The files of recovery episodes (data.py --fumble) that B collects under root, for Stage III's --data."""
+    return [f"{root}/data/{suite}_fumble.npz" for suite, n in (("single", B.fumble_single), ("long", B.fumble_long))
+            if n]
+
+
+def collect_data(root, B, timer):
+    """The demonstrations of both suites, then the recovery episodes of the budget, under root/data."""
+    for suite, n in (("single", B.single_episodes), ("long", B.long_episodes)):
+        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n), "--out",
+                                                 f"{root}/data/{suite}.npz"])
+    for suite, n in (("single", B.fumble_single), ("long", B.fumble_long)):
+        if n:
+            timer.run(f"data: {suite}, recoveries from a botched grasp", data.main, [
+                "--suite", suite, "--fumble", "--episodes", str(n), "--out", f"{root}/data/{suite}_fumble.npz"])
+
+
 def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=None, s3=None, batch=None, threads=None,
                keep=False, seed=0):
     """Stage I into runs/stage1, optionally Stage II, then Stage III (flags3=None skips it), each with `threads` torch
@@ -100,7 +119,7 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
-    common = ["--quick"] * B.quick + ["--data", train_data(root)] + \
+    common = ["--quick"] * B.quick + \
         ([] if threads is None else ["--threads", str(threads)]) + (["--seed", str(seed)] if seed else [])
     b1 = str(B.b1 if batch is None else batch)
     out = {}
@@ -112,7 +131,8 @@ def train_main(root, B, runs, flags1=(), flags2=None, flags3=(), s1=None, s2=Non
             out[name] = None
             return
         t0 = time.time()
-        run_stage(main, [*common, "--out", f"{runs}/{name}", *argv], procs)
+        files = [train_data(root), *(recovery_data(root, B) if name == "stage3" else [])]
+        run_stage(main, [*common, "--data", ",".join(files), "--out", f"{runs}/{name}", *argv], procs)
         out[name] = time.time() - t0
 
     stage("stage1", stage1_explicit.main, s1, ["--steps", str(s1), "--batch-size", b1, "--qa-batch", b1, *flags1],
@@ -157,9 +177,7 @@ def pipeline(args):
     os.makedirs(res_dir, exist_ok=True)
     torch.set_num_threads(args.threads)
     seed0 = data.EVAL_SEED_START + args.seed
-    for suite, n in (("single", B.single_episodes), ("long", B.long_episodes)):
-        timer.run(f"data: {suite}", data.main, ["--suite", suite, "--episodes", str(n), "--out",
-                                                 f"{root}/data/{suite}.npz"])
+    collect_data(root, B, timer)
     stage_times = timer.run("train: stages I, II, III", train_main, root, B, runs, flags2=[], s1=B.s1, s2=B.s2,
                             s3=B.s3, threads=args.threads)
     pols = main_policies(runs)
@@ -405,7 +423,8 @@ def write_results(root, update=True):
         raise SystemExit(f"{path} was written by an older pipeline, without {', '.join(sorted(missing))}: run python "
                          "eval.py --pipeline again")
     robust = {(p, q): r for p, q, r in rec["robust"]}
-    B = Budget(**{f.name: rec["budget"][f.name] for f in fields(Budget) if f.name in rec["budget"]})
+    before = {"fumble_single": 0, "fumble_long": 0}     # a record from before the recovery episodes had none
+    B = Budget(**{**before, **{f.name: rec["budget"][f.name] for f in fields(Budget) if f.name in rec["budget"]}})
     summary = write_summary(rec, B, root, robust)
     with open(f"{root}/results/summary.md", "w") as f:
         f.write(summary)

@@ -569,6 +569,72 @@ class ScriptedExpert:
         self.wait, self.hold = 0, goal      # close and open hold the hand where descend and lower left it
 
 
+class FumblingExpert(ScriptedExpert):
+    """The scripted expert with one botched grasp, to drive the unrecorded start of a recovery episode
+    (data.record_episode with fumble): on one target of the task (drawn per seed) it either closes beside it
+    ("miss": the grasp point FUMBLE_MISS away, so the fingers shut on nothing) or grasps it and loses it early in the
+    lift ("slip": once the fingers are 6 cm up the target is put back on the table beneath them, and they shut on
+    nothing), then goes on raising the empty closed hand to a height drawn per seed (one below the grasp: at once).
+    There it sets `hand_over`, and the clean expert takes over from that state (ScriptedExpert.resume: open, reach for
+    the target again). That is the state a trained policy stood still in at the end of most idle `long` episodes:
+    fingers shut on nothing, a target still on the table (EXPERIMENTS.md, thirty-fifth round)."""
+
+    def __init__(self, env, seed=None):
+        super().__init__(env, seed)
+        self.draw, self.hand_over = np.random.default_rng([0 if seed is None else seed, 13]), False
+        self.kind = ("miss", "slip")[int(self.draw.integers(2))]
+        # how high the empty hand rises before the hand-over (below the grasp: at once, beside the target)
+        self.rise_z = self.draw.uniform(EE_LOW[2], EE_HIGH[2])
+        self.slip_at = int(self.draw.integers(2, 7))          # lift steps before a slip
+        self.fumbling, self.steps = False, 0
+
+    def _start_target(self, index):
+        super()._start_target(index)
+        if index == 0:       # the task is known now: which target is fumbled
+            self.fumble_target = int(self.draw.integers(len(self.task.targets)))
+        if index == self.fumble_target:
+            self.rest_z = self.env.body_pos(self.task.targets[index])[2]
+        if index == self.fumble_target and self.kind == "miss":
+            obj = self.env.body_pos(self.task.targets[index])[:2]
+            # beside it across the fingers' closing axis (x), so that neither finger comes down on it; on the
+            # side the hand can reach
+            side = self.draw.choice([-1.0, 1.0])
+            if abs(obj[1] + side * FUMBLE_MISS) > EE_HIGH[1] - 0.01:
+                side = -side
+            offset = np.array([self.draw.uniform(-0.01, 0.01), side * FUMBLE_MISS])
+            self.jitter = self.jitter + offset
+
+    def act(self, obs=None):
+        env = self.env
+        if self.task is not env.task:
+            self.task = env.task
+            self._start_target(0)
+        if self.target_index == self.fumble_target and self.phase == "lift" and not self.fumbling:
+            self.steps += 1              # lift steps so far (a miss: the first one already rises on nothing)
+            # a slip once the fingertips are clear of where the object will lie (6 cm up)
+            if self.kind == "miss" or (self.steps > self.slip_at and env.ee_pos()[2] > self.rest_z + 0.06):
+                self.fumbling, self.steps = True, 0
+        if self.fumbling:
+            self.steps += 1
+            ee, name = env.ee_pos(), self.task.targets[self.target_index]
+            if self.kind == "slip" and self.steps == 1:      # it slips out of the shut fingers, back onto the table
+                p, q = env.body_pos(name), env.data.xquat[env._body(name).id]
+                env.place(name, [p[0], p[1], self.rest_z], yaw=2 * np.arctan2(q[3], q[0]))
+            self.hand_over = ee[2] >= self.rise_z - 0.01 or self.steps > 60
+            a = np.clip((np.append(ee[:2], self.rise_z) - ee) / MAX_DELTA, -1, 1) + self.rng.normal(0, 0.03, 3)
+            return np.clip(np.append(a, 1.0), -1, 1).astype(np.float32)
+        return super().act(obs)
+
+    def _plan(self, ee, obj, cont):
+        if self.target_index == self.fumble_target and self.phase == "lift":   # no "it slipped: start again" here
+            return np.append(ee[:2], self.carry_z), True, False
+        return super()._plan(ee, obj, cont)
+
+
+FUMBLE_MISS = 0.045      # metres in y: a grasp point this far beside an object closes on nothing
+                         # (its half-width 2.5 cm + a finger pad's 1 cm + 1 cm)
+
+
 for _id, _suite in (("LaRA/PickPlace-v0", "single"), ("LaRA/PickPlaceLong-v0", "long")):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=PickPlaceEnv, kwargs={"suite": _suite})

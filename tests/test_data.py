@@ -149,6 +149,44 @@ def test_takeover_records_only_the_experts_way_out():
     assert len(eps) == 3 and all(ep["states"][0, 2] < 0.15 for ep in eps)   # every one starts lowered by the policy
 
 
+def test_a_fumbled_grasp_is_recorded_from_the_empty_raised_hand_on(tmp_path):
+    """sim.FumblingExpert botches one grasp (closes beside the target, or the target slips out of the shut fingers)
+    and raises the empty hand; record_episode(fumble=True) records only the expert's way out from there: the first
+    recorded state has the fingers shut on nothing above the table, the expert opens them first (a reach, not a
+    release) and finishes, and the release memory counted only the targets placed before (what slipped was not let
+    go). data.py --fumble writes such episodes from their own seeds."""
+    env = data.collection_env("long", "train", fumble=True)
+    kinds = {}
+    for seed in range(data.FUMBLE_SEED_START, data.FUMBLE_SEED_START + 40):
+        fumbler = sim.FumblingExpert(env, seed=seed)
+        obs, _ = env.reset(seed=seed)
+        while not fumbler.hand_over:
+            obs, *_ = env.step(fumbler.act(obs))
+        kinds.setdefault((fumbler.kind, fumbler.fumble_target), seed)
+        if len(kinds) == 4:
+            break
+    assert {k for k, _ in kinds} == {"miss", "slip"} and {t for _, t in kinds} == {0, 1}, kinds
+    for (kind, target), seed in kinds.items():
+        ep = data.record_episode(env, seed, fumble=True)
+        assert ep is not None, (kind, seed)
+        fumbler = sim.FumblingExpert(env, seed=seed)
+        assert fumbler.kind == kind
+        assert ep["states"][0, 3] < 0.1 and ep["states"][0, 2] > 0.05, (kind, ep["states"][0])   # shut, raised
+        assert ep["actions"][0, 3] < 0, "the expert opens the empty hand first"
+        # the first target placed before a fumble of the second is the one release counted; the slip is none
+        count = data.releases(ep["states"][:, 3], ep["actions"][:, 3] > 0, ep["release_start"])
+        carry = (ep["phases"] == "carry") & (ep["expert_target"] == target)
+        assert count[0] == target and np.all(count[carry] == target) and count[-1] == 2, (kind, target, count)
+        seg = data.annotate_episode(ep)["segment"]
+        assert seg[0] == "reach" and "release" not in seg[:5], "opening the empty hand releases nothing"
+    env.close()
+    path = str(tmp_path / "single_fumble.npz")
+    data.main(["--suite", "single", "--fumble", "--episodes", "2", "--workers", "1", "--out", path])
+    d = data.load_dataset(path)
+    assert d["seeds"].min() >= data.FUMBLE_SEED_START and d["states"][0, 3] < 0.1
+    assert "--fumble" in data.regenerate_hint(path)
+
+
 def test_training_seeds_never_reach_evaluation_seeds(single):
     assert single["seeds"].max() < data.EVAL_SEED_START
     assert list(single["seeds"]) == sorted(set(single["seeds"]))
@@ -846,6 +884,8 @@ def test_release_memory_counts_each_object_held_and_let_go_from_the_robots_own_s
     held = np.r_[np.ones(3), np.full(7, 0.66), 0.67, 0.69, np.ones(2)]  # on an object, let go at step 10
     assert data.releases(held, close).tolist() == [0] * 12 + [1, 1]      # counted once the fingers are open again
     assert np.all(data.releases(held[:10], close[:10]) == 0)             # still holding at the end
+    slipped = np.r_[np.ones(3), np.full(4, 0.66), np.zeros(3), 0.5, np.ones(3)]   # held, then it slipped out
+    assert np.all(data.releases(slipped, close) == 0), "what slipped out of shut fingers was not let go"
 
 
 def test_memory_prompt_says_how_many_things_the_hand_has_let_go(long, toks):

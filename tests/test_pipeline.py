@@ -266,7 +266,8 @@ def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_pro
                                                                                        monkeypatch):
     """Budget.procs1 = procs3 = 2: Stages I and III are their scripts under torchrun, 2 processes of 1 thread, at the
     budget's global batches (Stage I with as many grounding questions), which the caller's flags override; Stage II,
-    whose procs2 is 1, stays in this process. A real Stage I run on the quick data first."""
+    whose procs2 is 1, stays in this process; Stage III alone also reads the recovery episodes (recovery_data). A
+    real Stage I run on the quick data first."""
     from dataclasses import replace
     B = replace(P.QUICK_BUDGET, procs1=2, procs3=2, b1=32, b3=32, box_fresh3=8)
     P.train_main(quick_root, B, str(tmp_path / "real"), flags3=None, s1=2, batch=8, threads=2)
@@ -291,6 +292,8 @@ def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_pro
     s1, s3 = (c for c, _ in cmds)
     assert (last(s1, "--batch-size"), last(s1, "--qa-batch")) == ("32", "32") and "--batch-size" not in in_process[0]
     assert (last(s3, "--batch-size"), last(s3, "--box-fresh")) == ("32", "0"), s3  # the budget's batch, the caller's
+    plain = P.train_data(quick_root)                 # no recovery episodes in this budget: every stage the same
+    assert last(s1, "--data") == last(in_process[0], "--data") == last(s3, "--data") == plain
 
     import stage1_explicit                                              # each stage its own: Stage I here, Stages
     cmds.clear(), in_process.clear()                                    # II and III under torchrun
@@ -300,6 +303,12 @@ def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_pro
     assert [os.path.basename(c[c.index("--nproc_per_node") + 2]) for c, _ in cmds] == ["stage2_curriculum.py",
                                                                                         "stage3_flow.py"]
     assert len(in_process) == 1 and last(in_process[0], "--batch-size") == "32"
+
+    cmds.clear()                                                        # recovery episodes: Stage III's alone
+    P.train_main(quick_root, replace(B, procs1=1, procs2=2, fumble_long=5), str(tmp_path / "fumble"), flags2=[],
+                 s1=1, s2=1, s3=1)
+    assert [last(c, "--data") for c, _ in cmds] == [plain, f"{plain},{quick_root}/data/long_fumble.npz"]
+    assert last(in_process[-1], "--data") == plain
 
     monkeypatch.setattr(P.subprocess, "run", lambda cmd, env: P.subprocess.CompletedProcess(cmd, 1))
     with pytest.raises(SystemExit, match="stage3_flow.py under torchrun exited with code 1"):
