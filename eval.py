@@ -284,7 +284,7 @@ LIFT_Z = 0.03            # "lifted": the first target at least 3 cm above its re
 MARKS = ("reached", "closed on it", "lifted", "success")   # rollout()'s marks ("closed on it": at the first try)
 LONG_MARKS = MARKS[:3] + ("placed", "reached 2nd", "lifted 2nd") + MARKS[3:]   # the same, with two targets
 LONG_CAUSES = ("2nd first", "stacked", "other container", "off table", "off table, once held",
-               "idle hand")   # why `long` fails (rollout())
+               "idle hand", "idle hand, fingers shut")   # why `long` fails (rollout())
 IDLE_STEPS, IDLE_RANGE = 40, 0.02   # "idle hand": over the last 40 steps of a failed episode the hand stayed in 2 cm
 STACK_DZ, STACK_DXY = 0.03, 0.04   # "stacked": the 2nd's centre this much above the 1st's, and this near it in x, y
 
@@ -305,7 +305,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     away), and of those 'off table, once held' (that target had been between both fingers before: dropped or flung,
     not pushed); 'idle hand' (the hand stayed within IDLE_RANGE in every axis over the last IDLE_STEPS steps:
     standing still, or going round the same few positions; a deterministic policy that sees the same observation
-    again repeats itself). A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in
+    again repeats itself), and of those 'idle hand, fingers shut' (at the end its fingers were shut on nothing:
+    closed past data.HOLD_LEVEL, where a held object stops them). A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in
     obs["boxes"] (oracle_boxes); one with `reseed` (Policy) is reseeded from the episode's seed."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
@@ -374,6 +375,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         causes = {c: v and not ok for c, v in causes.items()}       # causes of failure: marked in failures only
         still = len(last) == IDLE_STEPS and bool(np.all(last.max(0) - last.min(0) < IDLE_RANGE))
         causes["idle hand"] = not ok and still
+        causes["idle hand, fingers shut"] = causes["idle hand"] and env.gripper_opening() < data.HOLD_LEVEL
         marks |= causes
     return info["success"], t + 1, frames, info["task"], marks
 

@@ -484,8 +484,11 @@ def write_summary(rec, B, root, robust):
                      [(where[k], *(f"{r['funnel'][m]}/{r['n']}" for m in MARKS))
                       for k, r in S.items()]), ""]
     two = [k for k, r in S.items() if "placed" in r["funnel"]]
-    other = all("other container" in S[k]["funnel"] for k in two)      # not in the records of runs before it
-    causes = [c for c in LONG_CAUSES if other or c != "other container"]
+    titles = {"2nd first": "took the 2nd first", "stacked": "stacked the 2nd on the 1st",
+              "other container": "in the other container", "off table": "a target off the table",
+              "off table, once held": "off the table, once held", "idle hand": "idle hand at the end",
+              "idle hand, fingers shut": "of those, fingers shut on nothing"}
+    causes = [c for c in LONG_CAUSES if all(c in S[k]["funnel"] for k in two)]   # a record from before a cause: none
     if two:
         out += ["With two targets: placed = the first lay released in the container; then the same marks for the "
                 "second, counted once the first is placed.", "",
@@ -493,12 +496,12 @@ def write_summary(rec, B, root, robust):
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in LONG_MARKS[3:])) for k in two]),
                 "", "Why they fail, failed episodes in which each happened at some step (`eval.rollout`): the second "
                 "target lifted before the first; the second lying on the first, released; "
-                + "a target released in the container the instruction does not name; " * other +
-                "a target pushed or rolled more than 5 cm out of the area where objects are laid out; of those, one "
+                + "a target released in the container the instruction does not name; " * ("other container" in causes)
+                + "a target pushed or rolled more than 5 cm out of the area where objects are laid out; of those, one "
                 "that had been between both fingers before (dropped or flung, not pushed); the hand idle (within 2 "
-                "cm) over the last 40 steps.", "",
-                md_table(["suite", "took the 2nd first", "stacked the 2nd on the 1st"] + ["in the other container"] *
-                         other + ["a target off the table", "off the table, once held", "idle hand at the end"],
+                "cm) over the last 40 steps" + "; of those, with its fingers shut on nothing at the end" *
+                ("idle hand, fingers shut" in causes) + ".", "",
+                md_table(["suite"] + [titles[c] for c in causes],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in causes)) for k in two]), ""]
     explicit = lat["explicit CoT text + FAST tokens (Stage I)"]["median_ms"]
     out += ["## Inference modes and latency (same checkpoints, same observations, `single`)", "",

@@ -219,11 +219,22 @@ def test_long_funnel_marks_the_second_target_apart():
     assert not ok and marks == {"reached": True, "closed on it": True, "lifted": True, "placed": True,
                                 "reached 2nd": False, "lifted 2nd": False, "success": False,
                                 **dict.fromkeys(ev.LONG_CAUSES, False), "idle hand": True}   # it stays where it is
+    ok, _, _, _, marks = ev.rollout(_ShutAndStill(), env, ev.data.EVAL_SEED_START)
+    assert not ok and marks["idle hand"] and marks["idle hand, fingers shut"], marks    # closed on nothing, still
     # the second-named object first: reached and lifted, but before the first was placed, so no mark of the second's
     ok, _, _, _, marks = ev.rollout(_SecondFirst(env), env, ev.data.EVAL_SEED_START)
     assert not ok and marks["2nd first"] and marks["placed"], marks
     assert not marks["reached 2nd"] and not marks["lifted 2nd"], marks
     env.close()
+
+
+class _ShutAndStill:
+    """Closes the fingers on nothing and never moves: an idle hand with its fingers shut."""
+    def reset(self, instruction):
+        pass
+
+    def act(self, obs):
+        return np.array([0, 0, 0, 1.0], np.float32)
 
 
 class _SecondFirst(_ExpertPolicy):

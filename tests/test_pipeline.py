@@ -36,8 +36,8 @@ def test_quick_pipeline_writes_every_table_and_figure(quick_root):
 
 
 def test_the_summary_tabulates_why_long_fails_and_reads_records_from_before_a_cause(quick_root, tmp_path):
-    """The causes table has a column per eval.LONG_CAUSES; a summary.json of a run from before 'other container' was
-    counted is written again without that column (and without a column of blanks)."""
+    """The causes table has a column per eval.LONG_CAUSES; a summary.json of a run from before 'other container' (or
+    'idle hand, fingers shut') was counted is written again without that column (and without a column of blanks)."""
     def causes_table(text):
         i = text.index("| suite | took the 2nd first")
         return text[i:text.index("\n\n", i)].splitlines()
@@ -51,6 +51,12 @@ def test_the_summary_tabulates_why_long_fails_and_reads_records_from_before_a_ca
     (tmp_path / "results" / "summary.json").write_text(json.dumps(rec))
     header, _, row = causes_table(ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)]))
     assert "other container" not in header and header.count("|") == row.count("|") == 2 + len(ev.LONG_CAUSES) - 1
+    assert row.split(" | ")[-1].rstrip(" |") == f"{long['funnel']['idle hand, fingers shut']}/{long['n']}", row
+    del long["funnel"]["idle hand, fingers shut"]                   # from before the idle hand's fingers were told
+    (tmp_path / "results" / "summary.json").write_text(json.dumps(rec))
+    header, _, row = causes_table(ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)]))
+    assert "fingers shut" not in header and header.count("|") == row.count("|") == 2 + len(ev.LONG_CAUSES) - 2
+    assert header.endswith("idle hand at the end |"), header
 
 
 def test_eval_of_a_tiny_trained_checkpoint_returns_a_rate(quick_root):
