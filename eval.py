@@ -305,8 +305,8 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     away), and of those 'off table, once held' (that target had been between both fingers before: dropped or flung,
     not pushed); 'idle hand' (the hand stayed within IDLE_RANGE in every axis over the last IDLE_STEPS steps:
     standing still, or going round the same few positions; a deterministic policy that sees the same observation
-    again repeats itself), and of those 'idle hand, fingers shut' (at the end its fingers were shut on nothing:
-    closed past data.HOLD_LEVEL, where a held object stops them). A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in
+    again repeats itself), and of those 'idle hand, fingers shut' (its fingers stayed shut on nothing over those
+    steps: closed past data.HOLD_LEVEL, where a held object stops them; a hand that opens and closes again is not). A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in
     obs["boxes"] (oracle_boxes); one with `reseed` (Policy) is reseeded from the episode's seed."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
@@ -320,6 +320,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     held = [False] * len(targets)
     closed_on = None                 # where the first close command found the hand: near the first target or not
     hand = collections.deque(maxlen=IDLE_STEPS)    # the end effector's last positions, for 'idle hand'
+    fingers = collections.deque(maxlen=IDLE_STEPS)  # and the gripper's openings
     causes = dict.fromkeys(LONG_CAUSES, False)
     rng, frames = np.random.default_rng(seed), []
     reads_cot = getattr(policy, "true_cot", False) or getattr(policy, "cot_log", None) is not None
@@ -342,6 +343,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
             closed_on = bool(np.linalg.norm(env.ee_pos() - env.body_pos(targets[0])) < GRASP_TOL)
         obs, _, terminated, truncated, info = env.step(action)
         hand.append(env.ee_pos())
+        fingers.append(env.gripper_opening())
         for i, name in enumerate(targets):
             p = env.body_pos(name)
             reached[i] = reached[i] or bool(np.linalg.norm(hand[-1] - p) < GRASP_TOL)
@@ -375,7 +377,7 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
         causes = {c: v and not ok for c, v in causes.items()}       # causes of failure: marked in failures only
         still = len(last) == IDLE_STEPS and bool(np.all(last.max(0) - last.min(0) < IDLE_RANGE))
         causes["idle hand"] = not ok and still
-        causes["idle hand, fingers shut"] = causes["idle hand"] and env.gripper_opening() < data.HOLD_LEVEL
+        causes["idle hand, fingers shut"] = causes["idle hand"] and max(fingers) < data.HOLD_LEVEL
         marks |= causes
     return info["success"], t + 1, frames, info["task"], marks
 
