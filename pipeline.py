@@ -44,7 +44,7 @@ class Budget:
     s1: int = 3000                  # main run: Stage I steps (stage1_explicit.py's default)
     b1: int = 16                    # Stage I's global batch, and as many grounding questions a step (its default)
     s2: int = 300                   # Stage II steps per sub-stage
-    s3: int = 7500                  # Stage III steps
+    s3: int = 7000                  # Stage III steps (7,500 until the 35th round: no better, 77 s longer)
     b3: int = 32                    # Stage III's global batch (stage3_flow.py's default: 16)
     box_fresh3: int = 8             # Stage III's fresh box-readout scenes per step (its default: 4)
     procs1: int = 2                 # Stage I's torchrun processes of one torch thread (1: this process)
