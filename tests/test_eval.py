@@ -707,8 +707,9 @@ def test_true_cot_of_the_experts_own_frames_is_their_annotation():
 
 
 def test_true_cot_names_a_grasp_that_closed_on_air_a_reach():
-    """Fingers closed far from every object open again before the expert reaches: the annotator alone would call
-    that opening a release of the target; the true CoT names it a reach toward the target, with its box."""
+    """Fingers closed far from every object open again before the expert reaches: the true CoT names it a reach
+    toward the target, with its box, and the gripper open, not opening (the annotator calls the opening of an empty
+    hand no release since the thirty-fifth round; before, it called it a release of the target)."""
     import sim
     env, shadow = sim.PickPlaceEnv("single", split="all"), sim.PickPlaceEnv("single", split="all")
     env.reset(seed=5)
@@ -719,7 +720,7 @@ def test_true_cot_names_a_grasp_that_closed_on_air_a_reach():
     sub, box, reasoning = dg.true_cot(env, shadow, 5)
     assert sub == f"Subtask: reach toward the {env.task.names[target]}.", sub
     assert dg.parse_bbox(box) is not None and dg.iou(dg.parse_bbox(box), env.bbox(target)) > 0.7
-    assert reasoning.endswith("the gripper is opening."), reasoning
+    assert reasoning.endswith("the gripper is open."), reasoning
     env.close(), shadow.close()
 
 
