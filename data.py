@@ -164,11 +164,11 @@ def annotated_episodes(env, seeds, noise=0.0, policy=None, takeover=(0, 0), fumb
         env.close()
 
 
-def collection_env(suite, split, fumble=False):
-    """The env of a collection; a recovery episode (fumble) gets twice the step limit, so that the expert has its
+def collection_env(suite, split, takeover=False):
+    """The env of a collection; a takeover or recovery episode gets twice the step limit, so that the expert has its
     own full budget left after the unrecorded start."""
     return sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split,
-                            max_steps=2 * sim.MAX_STEPS[suite] if fumble else None)
+                            max_steps=2 * sim.MAX_STEPS[suite] if takeover else None)
 
 
 def collect_seeds(suite, split, noise, seeds, fumble=False):
@@ -219,8 +219,8 @@ def collect(suite="single", n_episodes=200, seed_start=0, split="train", verbose
         stream = expert_episodes(suite, split, noise, seed_start, workers if n_episodes >= SPAWN_MIN else 1,
                                  fumble=fumble)
     else:
-        env = sim.PickPlaceEnv(suite=suite, holdout=sim.HOLDOUT, split=split, max_steps=2 * sim.MAX_STEPS[suite])
-        stream = annotated_episodes(env, itertools.count(seed_start), noise, policy, takeover)
+        stream = annotated_episodes(collection_env(suite, split, takeover=True), itertools.count(seed_start), noise,
+                                    policy, takeover)
     episodes, seed, t0, last_print = [], seed_start, time.time(), 0.0
     while len(episodes) < n_episodes:
         assert seed < EVAL_SEED_START, f"training seed {seed} reached the evaluation seeds (>= {EVAL_SEED_START})"

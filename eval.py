@@ -306,8 +306,9 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
     not pushed); 'idle hand' (the hand stayed within IDLE_RANGE in every axis over the last IDLE_STEPS steps:
     standing still, or going round the same few positions; a deterministic policy that sees the same observation
     again repeats itself), and of those 'idle hand, fingers shut' (its fingers stayed shut on nothing over those
-    steps: closed past data.HOLD_LEVEL, where a held object stops them; a hand that opens and closes again is not). A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in
-    obs["boxes"] (oracle_boxes); one with `reseed` (Policy) is reseeded from the episode's seed."""
+    steps: closed past data.HOLD_LEVEL, where a held object stops them; a hand that opens and closes again is not).
+    A policy with `oracle` set (a diagnostic DiT) or `true_boxes` set gets the true boxes in obs["boxes"]
+    (oracle_boxes); one with `reseed` (Policy) is reseeded from the episode's seed."""
     obs, info = env.reset(seed=seed)
     policy.reset(info["instruction"])
     if hasattr(policy, "reseed"):       # a sampling Policy: this episode's noise from its seed

@@ -155,7 +155,7 @@ def test_a_fumbled_grasp_is_recorded_from_the_empty_raised_hand_on(tmp_path):
     recorded state has the fingers shut on nothing above the table, the expert opens them first (a reach, not a
     release) and finishes, and the release memory counted only the targets placed before (what slipped was not let
     go). data.py --fumble writes such episodes from their own seeds."""
-    env = data.collection_env("long", "train", fumble=True)
+    env = data.collection_env("long", "train", takeover=True)
     kinds = {}
     for seed in range(data.FUMBLE_SEED_START, data.FUMBLE_SEED_START + 40):
         fumbler = sim.FumblingExpert(env, seed=seed)
