@@ -40,7 +40,7 @@ class Budget:
     single_episodes: int = 2400     # demonstrations (data.py's defaults)
     long_episodes: int = 600
     fumble_single: int = 0          # recovery episodes after a botched grasp (data.py --fumble) for Stage III
-    fumble_long: int = 0            # alone (off: 300 + 300 lost 14 and 24 of 200, EXPERIMENTS.md, 35th round)
+    fumble_long: int = 0            # alone (off: 300 + 300 cost `long` 14, `single` 24 of 200; EXPERIMENTS.md, 35th)
     s1: int = 3000                  # main run: Stage I steps (stage1_explicit.py's default)
     b1: int = 16                    # Stage I's global batch, and as many grounding questions a step (its default)
     s2: int = 300                   # Stage II steps per sub-stage
@@ -499,7 +499,7 @@ def write_summary(rec, B, root, robust):
                 + "a target released in the container the instruction does not name; " * ("other container" in causes)
                 + "a target pushed or rolled more than 5 cm out of the area where objects are laid out; of those, one "
                 "that had been between both fingers before (dropped or flung, not pushed); the hand idle (within 2 "
-                "cm) over the last 40 steps" + "; of those, with its fingers shut on nothing at the end" *
+                "cm) over the last 40 steps" + "; of those, with its fingers shut on nothing over those steps" *
                 ("idle hand, fingers shut" in causes) + ".", "",
                 md_table(["suite"] + [titles[c] for c in causes],
                          [(where[k], *(f"{S[k]['funnel'][m]}/{S[k]['n']}" for m in causes)) for k in two]), ""]
