@@ -44,6 +44,9 @@ FLOW_STEPS = 1           # the DiT's Euler steps at inference (trained checkpoin
                          # zero noise one step returns the velocity at tau = 0, the DiT's estimate of the mean chunk;
                          # it succeeded in 144 of 200 single episodes where 4 steps did in 132 (EXPERIMENTS.md, third
                          # round)
+REGRASP = True           # the grasp check (Policy._regrasp; not in the paper): on 600 paired `long` episodes of two
+                         # Stage III policies 435 successes with it, 403 without (EXPERIMENTS.md, thirty-sixth round)
+REOPEN = np.array([0.0, 0.0, 1.0, -1.0], np.float32)   # its action: the hand up at full speed, the fingers opening
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -66,7 +69,7 @@ class Policy:
     Acts with the first `exec_horizon` actions of each chunk, then queries again (receding horizon)."""
 
     def __init__(self, ck, mode="auto", exec_horizon=None, device="cpu", seed=0, noise_scale=NOISE_SCALE,
-                 flow_steps=FLOW_STEPS, true_boxes=False, unstick=0.0, ensemble=0.0, true_cot=0):
+                 flow_steps=FLOW_STEPS, true_boxes=False, unstick=0.0, ensemble=0.0, true_cot=0, regrasp=REGRASP):
         ck = load_checkpoint(ck) if isinstance(ck, str) else ck
         self.stage, self.dcfg = ck["stage"], ck["data_config"]
         self.model = build_model(ck).to(device).eval()
@@ -111,12 +114,14 @@ class Policy:
         # policy that only watches another act, by diagnostics.ReadoutWatch through remember())
         self.reads_memory = self.dit is not None and self.dit.cfg.memory
         self.memory, self.memory_now = data.ReleaseMemory(), 0
+        # the grasp check (_regrasp): on or off, reopening now, and how often it has fired since this Policy was built
+        self.regrasp, self.reopening, self.regrasps = regrasp, False, 0
         # what depends on the prompt alone (the FiLM parameters of the instruction, per prompt: reset) or on the weights
         # alone (the DiT's adaLN parameters of its Euler taus, per step count), computed once instead of at every query
         self.films, self.mods = {}, {}
 
     def reset(self, instruction):
-        self.queue, self.last_state = [], None
+        self.queue, self.last_state, self.reopening = [], None, False
         # the prompt per release count: " #k" in it for a --memory-prompt model, the same prompt for every count else
         self.prompts = [data.prompt_ids(self.tok, instruction, k if self.dcfg.get("memory_prompt") else 0)
                         for k in range(data.MAX_MEMORY + 1)]
@@ -200,9 +205,27 @@ class Policy:
 
     def act(self, obs):
         self.remember(obs)
-        a = self._act(obs)
+        a = self._regrasp(obs) if self.regrasp else None
+        if a is None:
+            a = self._act(obs)
         self.remember(obs, a)
         return a
+
+    def _regrasp(self, obs):
+        """The grasp check (not in the paper; a gripper-width check, as pick-and-place robots have): fingers told to
+        close data.HOLD_STEPS steps running that are shut past data.HOLD_LEVEL, where an object would have stopped
+        them, missed what they went for or let it slip. The demonstrations never show a shut empty hand, and from
+        one the DiT carries on with nothing in it, often standing idle to the end (EXPERIMENTS.md, thirty-fifth
+        round). So the check drops the queued actions and plays REOPEN until the fingers are open (data.OPEN_LEVEL,
+        about 3 steps, the hand some 6 cm higher); then the policy acts again on what it sees. It reads the robot's
+        own measurements and commands only, as the release memory does, and nothing it does counts as a release.
+        Returns the action to play, or None: the policy acts."""
+        opening = float(obs["state"][3])
+        if not self.reopening and self.memory.closed_for >= data.HOLD_STEPS and opening < data.HOLD_LEVEL:
+            self.reopening, self.queue, self.regrasps = True, [], self.regrasps + 1
+        if self.reopening and opening >= data.OPEN_LEVEL:
+            self.reopening = False
+        return REOPEN.copy() if self.reopening else None
 
     def _act(self, obs):
         if self.ensemble:       # ACT's temporal ensembling: a chunk every step, the overlapping predictions averaged
@@ -386,13 +409,18 @@ def rollout(policy, env, seed, perturb=None, frames_every=0):
 def success_rate(policy, suite="single", episodes=100, split="train", perturb=None, seed_start=None,
                  holdout=HOLDOUT, log_every=0, max_steps=None):
     """Success over `episodes` evaluation seeds; {'rate', 'ci', 'n', 'k', 'families': {family: (k, n)},
-    'funnel': {mark: episodes} (the marks of rollout(), counted), 'failed': the seeds of the failed episodes}."""
+    'funnel': {mark: episodes} (the marks of rollout(), counted), 'failed': the seeds of the failed episodes,
+    'regrasp': [episodes in which the grasp check fired, successes among them] (a Policy with it on; else None)}."""
     seed_start = data.check_eval_seeds(data.EVAL_SEED_START if seed_start is None else seed_start)
     env = sim.PickPlaceEnv(suite=suite, holdout=holdout, split=split, max_steps=max_steps)
     wins, fams, funnel, failed, t0 = 0, {}, {}, [], time.time()
+    checks = [0, 0] if getattr(policy, "regrasp", False) else None
     for i in range(episodes):
+        fired = getattr(policy, "regrasps", 0)
         ok, _, _, task, marks = rollout(policy, env, seed_start + i, perturb)
         wins += ok
+        if checks is not None and policy.regrasps > fired:
+            checks = [checks[0] + 1, checks[1] + ok]
         if not ok:
             failed.append(seed_start + i)
         k, n = fams.get(family(task), (0, 0))
@@ -404,7 +432,7 @@ def success_rate(policy, suite="single", episodes=100, split="train", perturb=No
                   f"{(time.time() - t0) / (i + 1):.2f} s/episode", flush=True)
     env.close()
     return {"rate": wins / episodes, "ci": wilson(wins, episodes), "n": episodes, "k": wins, "families": fams,
-            "funnel": funnel, "failed": failed}
+            "funnel": funnel, "failed": failed, "regrasp": checks}
 
 
 def placements(policy, episodes=100, seed_start=None, split="train"):
@@ -589,6 +617,9 @@ class Args:
     """a DiT policy that finds its state within this many metres (and gripper opening) of where it was at its last
     query samples that chunk (noise 1, 4 Euler steps) instead of taking the mean chunk, which would repeat itself
     (0: off)"""
+    regrasp: bool = REGRASP
+    """the grasp check (not in the paper): fingers told to close that shut on nothing open again, the hand rising,
+    before the policy acts on (--no-regrasp: the policy alone)"""
     true_boxes: bool = False
     """a diagnostic: a --box-head Stage III policy acts on the true boxes from the simulator instead of its readout's
     (what a perfect readout would give it)"""
@@ -667,7 +698,8 @@ class Args:
 
 # The policy's settings. Each command says which of them it reads; one set away from its default that the command
 # does not read stops it, instead of being ignored.
-POLICY_ARGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble", "true_cot")
+POLICY_ARGS = ("mode", "exec_horizon", "noise_scale", "flow_steps", "true_boxes", "unstick", "ensemble", "true_cot",
+               "regrasp")
 POLICY_FLAGS = POLICY_ARGS + ("perturb",)     # perturb acts on the observations, not in the Policy
 
 
@@ -829,6 +861,9 @@ def main(argv=None):
                      seed_start=data.EVAL_SEED_START + args.seed, log_every=10)
     print(f"{args.ckpt} ({policy.mode}) on {args.suite}/{args.split}, {args.perturb}: {pct(r)}")
     print("  where it fails: " + ", ".join(f"{m} {v}/{r['n']}" for m, v in r["funnel"].items()))
+    if r["regrasp"] is not None:
+        print(f"  the grasp check fired in {r['regrasp'][0]}/{r['n']} episodes, {r['regrasp'][1]} of them successes "
+              "(--no-regrasp: without it)")
     for f, (k, n) in sorted(r["families"].items()):
         print(f"  {f}: {k}/{n}")
     if args.failures and r["failed"]:

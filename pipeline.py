@@ -187,6 +187,10 @@ def pipeline(args):
          "long": timer.run("eval: LaRA on long", evaluate, lara, "long", B.eval_long, log_every=25),
          "holdout": timer.run("eval: LaRA on held-out combinations", evaluate, lara, "single", B.eval_holdout,
                               split="holdout")}
+    # the same policy without the grasp check (eval.Policy._regrasp, not in the paper), on the same seeds
+    bare = Policy(f"{runs}/stage3/ckpt.pt", regrasp=False)
+    no_check = {k: timer.run(f"eval: LaRA without the grasp check on {k}", evaluate, bare, k, n)
+                for k, n in (("single", B.eval_single), ("long", B.eval_long))}
     modes = {name: S["single"] if p is lara else timer.run(f"eval: {name}", evaluate, p, "single", B.eval_modes)
              for name, p in pols.items()}
     lat = timer.run("latency", latency, pols, B.latency_calls, threads=args.threads)
@@ -218,7 +222,8 @@ def pipeline(args):
               "threads": args.threads, "budget": asdict(B), "stage_times": stage_times, "modes": modes,
               "training": trained_stages(runs), "sampler": sampler(),
               "robust": [[p, q, r] for (p, q), r in robust.items()], "erank": erank, "role_acc": role_acc,
-              "captions": captions, "reliance": reliance, "grounding": grounding, "layouts": sim.LAYOUT_VERSION}
+              "captions": captions, "reliance": reliance, "grounding": grounding, "layouts": sim.LAYOUT_VERSION,
+              "no_check": no_check}
     with open(f"{res_dir}/summary.json", "w") as f:
         json.dump(record, f, indent=1, default=plain)
     write_results(root, args.update_readme)
@@ -473,6 +478,15 @@ def write_summary(rec, B, root, robust):
                      ("met" if r["rate"] >= t else "not met") if t else "-"))
     out += ["## Closed-loop success of the LaRA policy (Stage III: latent thinking + DiT)", "",
             md_table(["suite", "success % [95% CI] (n)", "target", ""], rows), ""]
+    bare = rec.get("no_check", {})       # a record from before the grasp check: none
+    if bare:
+        out += ["The grasp check (`eval.Policy._regrasp`, not in the paper): fingers told to close that shut on "
+                "nothing open again while the hand rises, and then the policy acts on. The same policy with and "
+                "without it, on the same seeds:", "",
+                md_table(["suite", "with the check", "without", "episodes where it fired (successes)"],
+                         [(where[k], pct(S[k]), pct(r), "{}/{} ({})".format(S[k]["regrasp"][0], S[k]["n"],
+                                                                            S[k]["regrasp"][1])
+                           if S[k].get("regrasp") else "-") for k, r in bare.items()]), ""]
     fam = sorted(set(f for r in S.values() for f in r["families"]))
     out += ["Per task family (first target's shape -> container kind), successes / episodes:", "",
             md_table(["family"] + list(S), [(f, *(f"{S[k]['families'].get(f, (0, 0))[0]}/"
