@@ -475,8 +475,9 @@ def collect_takeovers(ckpt, suite, episodes, out, seed=0):
     """Recovery data, DAgger-style: the policy of ckpt drives each training episode for a number of steps drawn from
     [0, 2/3 of the step limit), then the scripted expert takes over from the state the policy left (a missed grasp,
     an empty hand over the container, the wrong object) and finishes; only the expert's part is recorded."""
-    episodes = data.collect(suite, episodes, seed_start=data.TAKEOVER_SEED_START, policy=Policy(ckpt, seed=seed),
-                            takeover=(0, 2 * sim.MAX_STEPS[suite] // 3))
+    # the policy alone, without the grasp check: the states it fails in are what the expert is to recover from
+    episodes = data.collect(suite, episodes, seed_start=data.TAKEOVER_SEED_START,
+                            policy=Policy(ckpt, seed=seed, regrasp=False), takeover=(0, 2 * sim.MAX_STEPS[suite] // 3))
     data.save_dataset(out, episodes, suite)
     print(f"wrote {out}")
     return episodes

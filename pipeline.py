@@ -26,7 +26,7 @@ import data
 import sim
 from diagnostics import attention_png, bbox_at_start, bbox_attention, collect_latents, effective_rank, latent_figure
 from eval import (EXEC_HORIZON, FLOW_STEPS, GRASP_TOL, LIFT_Z, LONG_CAUSES, LONG_MARKS, MARKS, NOISE_SCALE,
-                  PAPER_IMAGE, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
+                  PAPER_IMAGE, REGRASP, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
                   perturbations, rollout_strip, success_rate, trained_mode)
 from model import N_THINK, STAGES, load_checkpoint
 from stage1_explicit import image_reliance
@@ -281,7 +281,7 @@ def trained_stages(runs):
 def sampler():
     """How the evaluated policies act (the module's defaults), as the summary states it."""
     return {"exec_horizon": EXEC_HORIZON, "horizon": data.HORIZON, "noise_scale": NOISE_SCALE,
-            "flow_steps": FLOW_STEPS}
+            "flow_steps": FLOW_STEPS, "regrasp": REGRASP}
 
 
 def plain(x):
@@ -339,7 +339,8 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
            "results": {}}
     trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
     for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
-        pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode)
+        # without the grasp check, as every ablation cell before it was evaluated, so that the cells compare
+        pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode, regrasp=False)
         for suite, n in (("single", B.eval_single), ("long", B.eval_long)):
             r = out["results"][f"{mode} {suite}"] = evaluate(pol, suite, episodes or n)
             print(f"ablation {name!r} at the main budget, inference {mode}, {suite}: {pct(r)}; " +
@@ -451,7 +452,8 @@ def write_summary(rec, B, root, robust):
            f" Evaluation seeds from {data.EVAL_SEED_START + rec['seed']} (training seeds are below "
            f"{data.EVAL_SEED_START}); policies act with the first {how['exec_horizon']} actions of each chunk of "
            f"{how['horizon']}, the DiT integrating from noise of std {how['noise_scale']} in {how['flow_steps']} "
-           "Euler step(s). "
+           "Euler step(s)" + (", with the grasp check (`eval.Policy._regrasp`, not in the paper) on but where a table "
+                              "says otherwise" if how.get("regrasp", "no_check" in rec) else "") + ". "
            f"Budget: {asdict(B)}.", ""]
     rows = []
     for st, ck in rec["training"].items():
@@ -484,9 +486,9 @@ def write_summary(rec, B, root, robust):
                 "nothing open again while the hand rises, and then the policy acts on. The same policy with and "
                 "without it, on the same seeds:", "",
                 md_table(["suite", "with the check", "without", "episodes where it fired (successes)"],
-                         [(where[k], pct(S[k]), pct(r), "{}/{} ({})".format(S[k]["regrasp"][0], S[k]["n"],
-                                                                            S[k]["regrasp"][1])
-                           if S[k].get("regrasp") else "-") for k, r in bare.items()]), ""]
+                         [(where[k], pct(S[k]), pct(r),
+                           f"{S[k]['regrasp'][0]}/{S[k]['n']} ({S[k]['regrasp'][1]})" if S[k].get("regrasp") else "-")
+                          for k, r in bare.items()]), ""]
     fam = sorted(set(f for r in S.values() for f in r["families"]))
     out += ["Per task family (first target's shape -> container kind), successes / episodes:", "",
             md_table(["family"] + list(S), [(f, *(f"{S[k]['families'].get(f, (0, 0))[0]}/"
@@ -539,10 +541,10 @@ def write_summary(rec, B, root, robust):
             "Each variant is trained by `python eval.py --ablation NAME`, not by the pipeline (about an hour each "
             "here): the main run's steps, Stage II for the latent text variants only, and Stage III with "
             "`--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
-            "the DiT. The text-CoT variant, which writes its CoT at inference, keeps `L_cot` on its explicit "
-            "sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets the CoT), and those "
-            "sequences end its CoT with \" Action:\", where its decoder stops. The pipeline tabulates the "
-            "results/ablation_*.json that it finds under its root, each row "
+            "the DiT, without the grasp check. The text-CoT variant, which writes its CoT at inference, keeps "
+            "`L_cot` on its explicit sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets "
+            "the CoT), and those sequences end its CoT with \" Action:\", where its decoder stops. The pipeline "
+            "tabulates the results/ablation_*.json that it finds under its root, each row "
             "with the steps and the machine of its run (a variant trained again with another seed, `--ablation NAME "
             "--train-seed k`, has a row for that run below its own); success % [95% CI] (n), evaluation seeds from "
             f"{data.EVAL_SEED_START}.", "", abl[0], "",

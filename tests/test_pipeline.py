@@ -30,14 +30,19 @@ def test_quick_pipeline_writes_every_table_and_figure(quick_root):
     for png in ("rollouts.png", "latents_pca.png", "bbox_attention.png"):
         with open(os.path.join(quick_root, "results", png), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
-    S = json.load(open(os.path.join(quick_root, "results", "summary.json")))["success"]
+    rec = json.load(open(os.path.join(quick_root, "results", "summary.json")))
+    S = rec["success"]
     assert set(S) == {"single", "long", "holdout"}
     assert all(0.0 <= r["rate"] <= 1.0 and r["n"] >= 1 for r in S.values())
+    # the LaRA policy with the grasp check (the default) and without it, on the same seeds
+    assert all(S[k]["regrasp"] is not None and rec["no_check"][k]["regrasp"] is None for k in ("single", "long"))
+    assert "| suite | with the check | without | episodes where it fired (successes) |" in text
 
 
 def test_the_summary_tabulates_why_long_fails_and_reads_records_from_before_a_cause(quick_root, tmp_path):
     """The causes table has a column per eval.LONG_CAUSES; a summary.json of a run from before 'other container' (or
-    'idle hand, fingers shut') was counted is written again without that column (and without a column of blanks)."""
+    'idle hand, fingers shut') was counted is written again without that column (and without a column of blanks), and
+    one from before the grasp check without the table of the policy without it."""
     def causes_table(text):
         i = text.index("| suite | took the 2nd first")
         return text[i:text.index("\n\n", i)].splitlines()
@@ -57,6 +62,10 @@ def test_the_summary_tabulates_why_long_fails_and_reads_records_from_before_a_ca
     header, _, row = causes_table(ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)]))
     assert "fingers shut" not in header and header.count("|") == row.count("|") == 2 + len(ev.LONG_CAUSES) - 2
     assert header.endswith("idle hand at the end |"), header
+    del rec["no_check"]                     # from before the grasp check: no table of the policy without it
+    (tmp_path / "results" / "summary.json").write_text(json.dumps(rec))
+    text = ev.main(["--pipeline", "--summary-only", "--root", str(tmp_path)])
+    assert "## Closed-loop success" in text and "with the check" not in text
 
 
 def test_eval_of_a_tiny_trained_checkpoint_returns_a_rate(quick_root):
@@ -66,6 +75,42 @@ def test_eval_of_a_tiny_trained_checkpoint_returns_a_rate(quick_root):
     assert 0.0 <= r["rate"] <= 1.0 and r["n"] == 2 and sum(n for _, n in r["families"].values()) == 2
     lo, hi = r["ci"]
     assert 0.0 <= lo <= r["rate"] <= hi <= 1.0
+
+
+def test_the_grasp_check_opens_fingers_shut_on_nothing(quick_root):
+    """A DiT that closes on nothing and holds still (as the trained one carries an empty hand): with the grasp check
+    the queued actions are dropped and the fingers open again while the hand rises, over and over, the policy acting
+    in between; without it the hand ends idle with its fingers shut. success_rate counts the episodes where it fired."""
+    import sim
+    ck = os.path.join(quick_root, "runs", "stage3", "ckpt.pt")
+    env = sim.PickPlaceEnv("long", max_steps=60)
+    close = np.array([0, 0, 0, 1.0], np.float32)
+    marks, policies = {}, {}
+    for on in (True, False):
+        policy = policies[on] = ev.Policy(ck, regrasp=on)
+
+        def scripted(obs, policy=policy):       # close and hold still, a chunk of it queued at every query
+            policy.queue = [close] * 3
+            return close
+        policy._act = scripted
+        seen, act = [], policy.act
+        policy.act = lambda obs, act=act, seen=seen, p=policy: seen.append(
+            (obs["state"].copy(), act(obs), len(p.queue))) or seen[-1][1]
+        _, _, _, _, marks[on] = ev.rollout(policy, env, ev.data.EVAL_SEED_START)
+        states, actions, queued = map(np.array, zip(*seen))
+        reopen = np.all(actions == ev.REOPEN, axis=1)
+        if on:
+            assert policy.regrasps >= 3 and reopen.any() and not reopen.all()   # the policy acts in between
+            assert np.all(queued[reopen] == 0)                                  # its queued chunk was dropped
+            assert states[-20:, 3].max() >= ev.data.OPEN_LEVEL                  # the fingers open again
+            first = np.flatnonzero(reopen)[0]
+            assert states[first + 2, 2] > states[first, 2] + 0.02               # and the hand rises
+        else:
+            assert policy.regrasps == 0 and not reopen.any() and states[-20:, 3].max() < ev.data.HOLD_LEVEL
+    assert marks[False]["idle hand, fingers shut"] and not marks[True]["idle hand, fingers shut"], marks
+    env.close()
+    assert ev.success_rate(policies[True], "long", episodes=2, max_steps=30)["regrasp"] == [2, 0]
+    assert ev.success_rate(policies[False], "long", episodes=2, max_steps=30)["regrasp"] is None
 
 
 def test_policy_actions_are_valid_env_actions(quick_root):
