@@ -405,6 +405,11 @@ class ReleaseMemory:
             self.count, self.letting_go = self.count + 1, False
         return min(self.count, MAX_MEMORY)
 
+    def shut_on_nothing(self):
+        """The fingers told to close HOLD_STEPS steps running are shut past HOLD_LEVEL at the last observe: they
+        missed what they went for, or it slipped out (eval.Policy's grasp check)."""
+        return self.closed_for >= HOLD_STEPS and self.opening < HOLD_LEVEL
+
     def command(self, close):
         if close:
             self.closed_for += 1

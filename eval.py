@@ -220,10 +220,9 @@ class Policy:
         about 3 steps, the hand some 6 cm higher); then the policy acts again on what it sees. It reads the robot's
         own measurements and commands only, as the release memory does, and nothing it does counts as a release.
         Returns the action to play, or None: the policy acts."""
-        opening = float(obs["state"][3])
-        if not self.reopening and self.memory.closed_for >= data.HOLD_STEPS and opening < data.HOLD_LEVEL:
+        if not self.reopening and self.memory.shut_on_nothing():     # remember(obs) has observed this opening
             self.reopening, self.queue, self.regrasps = True, [], self.regrasps + 1
-        if self.reopening and opening >= data.OPEN_LEVEL:
+        if self.reopening and self.memory.opening >= data.OPEN_LEVEL:
             self.reopening = False
         return REOPEN.copy() if self.reopening else None
 
