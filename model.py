@@ -426,6 +426,16 @@ def ema_update(target, online, tau):
 # ----------------------------------------------------------------------------------------------------------------
 # 3. The transformer with a KV cache and latent thinking
 # ----------------------------------------------------------------------------------------------------------------
+def attend(q, k, v, attn_mask=None):
+    """F.scaled_dot_product_attention, in fp32 when bf16 inputs reach it on a CPU (under the training's bf16
+    autocast): there torch's bf16 attention is slower than fp32 (its backward about 6x, measured on a Zen 5 core),
+    while bf16 matrix products are 4x faster than fp32 ones."""
+    if q.dtype == torch.bfloat16 and q.device.type == "cpu":
+        with torch.autocast("cpu", enabled=False):
+            return F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=attn_mask)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+
+
 class Block(nn.Module):
     """Pre-norm transformer block; `kv` is this layer's cache (keys, values) of the earlier positions."""
 
@@ -447,7 +457,7 @@ class Block(nn.Module):
             self.attn = (q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])).masked_fill(~mask, float("-inf")).softmax(-1)
             y = self.attn @ v
         else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            y = attend(q, k, v, attn_mask=mask)
         x = x + self.out(y.transpose(1, 2).reshape(B, T, d))
         x = x + self.mlp(self.ln2(x))
         return x, (k, v)
@@ -697,7 +707,7 @@ class DiTBlock(nn.Module):
         s1, g1, b1, s2, g2, b2 = mod.chunk(6, dim=2)          # each (B or 1, 1, d); scales and gates are 1 + ada
         h = torch.addcmul(b1, self.ln1(x), s1)                 # = ln1(x) * s1 + b1 in one op (batch 1: ops cost)
         k, v = kv if self.cross else self.keys_values(h)
-        y = F.scaled_dot_product_attention(self.heads(self.q(h)), k, v, attn_mask=mask if self.cross else None)
+        y = attend(self.heads(self.q(h)), k, v, attn_mask=mask if self.cross else None)
         x = torch.addcmul(x, g1, self.out(y.transpose(1, 2).reshape(B, N, d)))
         return torch.addcmul(x, g2, self.mlp(torch.addcmul(b2, self.ln2(x), s2)))
 
@@ -739,7 +749,7 @@ class BoxReadout(nn.Module):
             q = q + self.memory(needs_memory(memory, B)).view(B, 2, d)
         q = q.view(B, 2, h, d // h).transpose(1, 2)                                            # (B, h, 2, dh)
         mask = ~cond_pad[:, None, None] if cond_pad.any() else None
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(B, 2, d)
+        o = attend(q, k, v, attn_mask=mask).transpose(1, 2).reshape(B, 2, d)
         return torch.sigmoid(self.mlp(o)).flatten(1)                                            # (B, 2 n_out)
 
 

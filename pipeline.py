@@ -274,8 +274,15 @@ def side_by_side(script, argvs):
 def trained_stages(runs):
     """{stage: {"step", "metrics"}} of the main run's checkpoints, for the summary's training table."""
     cks = {st: load_checkpoint(f"{runs}/{st}/ckpt.pt", st) for st in STAGES}
-    return {st: {"step": ck["step"], "batch": ck["args"]["batch_size"], "metrics": ck["metrics"]}
-            for st, ck in cks.items()}
+    return {st: {"step": ck["step"], "batch": ck["args"]["batch_size"], "metrics": ck["metrics"],
+                 "precision": logged_precision(f"{runs}/{st}/metrics.jsonl")} for st, ck in cks.items()}
+
+
+def logged_precision(path):
+    """The precision a run trained in, from the last line of its metrics.jsonl ('fp32' before it was logged)."""
+    with open(path) as f:
+        lines = f.read().splitlines()
+    return json.loads(lines[-1]).get("precision", "fp32") if lines else "fp32"
 
 
 def sampler():
@@ -459,7 +466,7 @@ def write_summary(rec, B, root, robust):
     for st, ck in rec["training"].items():
         losses = ", ".join(f"{k} {v:.3f}" for k, v in ck["metrics"].items() if k.startswith("L_"))
         rows.append((st, ck["step"] if st != "stage2" else f"3 x {ck['step'] // 3}", ck.get("batch", "-"),
-                     f"{stage_times[st]:.0f} s", losses))
+                     ck.get("precision", "fp32"), f"{stage_times[st]:.0f} s", losses))
     b = rec["budget"]
     old = b.get("procs", 1)        # before the thirty-fourth round: one "procs" for Stages I and III, Stage II in one
     procs = {"I": b.get("procs1", old), "II": b.get("procs2", 1), "III": b.get("procs3", old)}
@@ -471,8 +478,10 @@ def write_summary(rec, B, root, robust):
     how_run = "; ".join(([f"{stages(under)} under torchrun, {procs[under[0]]} processes of 1 torch thread"]
                          if under else []) + ([f"{stages(rest)} in one process of {rec['threads']} torch threads"]
                                               if rest else []))
-    out += [f"## Training (main run: {how_run})", "", md_table(["stage", "steps", "global batch", "wall time",
-            "final losses (mean of the last log interval)"], rows), ""]
+    out += [f"## Training (main run: {how_run})", "", md_table(["stage", "steps", "global batch", "precision",
+                                                                "wall time",
+                                                                "final losses (mean of the last log interval)"], rows),
+            ""]
     where, rows = {"single": "single", "long": "long", "holdout": "single, held-out combinations"}, []
     for name, r in S.items():
         t = TARGETS.get(name)

@@ -32,6 +32,7 @@ import json
 import math
 import os
 import random
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
@@ -64,6 +65,11 @@ class TrainArgs:
     """'auto' (cuda if available), 'cpu' or 'cuda'"""
     threads: int = 2
     """torch CPU threads"""
+    precision: str = "auto"
+    """'bf16': the forward passes under bfloat16 autocast (matrix products in bf16, the weights, the optimizer and the
+    attention in fp32; not in the paper's text, as its GPUs' usual mixed precision); 'fp32'; 'auto': bf16 on a CUDA
+    device that has it and on a CPU with native bf16 arithmetic (AVX512-BF16 or AMX), where a step takes about
+    two-thirds of the fp32 time (eval.py --bench-model), fp32 elsewhere"""
     log_every: int = 50
     """print a progress line and append metrics every this many steps"""
     resume: bool = False
@@ -199,6 +205,7 @@ def setup(args):
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     else:
         device = torch.device(args.device)
+    resolve_precision(args.precision, device)      # a wrong --precision stops here, before the data load
     if "RANK" in os.environ:   # started by torchrun, which sets RANK, LOCAL_RANK and WORLD_SIZE
         if device.type == "cuda":
             device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))   # one GPU per process
@@ -264,6 +271,28 @@ def make_optimizer(groups, weight_decay):
     kernel for all the parameters instead of torch's loop over them on a CPU (eval.py --bench-model times both)."""
     return torch.optim.AdamW([{"params": [p for p in ps if p.requires_grad], "lr": lr, "base_lr": lr}
                               for ps, lr in groups], weight_decay=weight_decay, fused=True)
+
+
+def cpu_has_bf16():
+    """Whether this CPU multiplies bfloat16 natively (the avx512_bf16 or amx_bf16 flag of /proc/cpuinfo, Linux):
+    elsewhere oneDNN emulates bf16, and a bf16 step is slower than an fp32 one."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return bool(re.search(r"\b(avx512_bf16|amx_bf16)\b", flags))
+
+
+def resolve_precision(name, device):
+    """'auto' -> 'bf16' or 'fp32' for this device (see TrainArgs.precision); 'bf16' and 'fp32' stay."""
+    if name not in ("auto", "bf16", "fp32"):
+        raise SystemExit(f"--precision {name!r}: use 'auto', 'bf16' or 'fp32'")
+    if name != "auto":
+        return name
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
 
 
 def to_device(batch, device):
@@ -361,20 +390,25 @@ def train_steps(opt, loss_fn, modules, n_steps, args, progress, start=0, offset=
     nn.Module); AdamW, cosine, clipping. `offset` shifts the printed/logged step (a sub-stage inside a longer stage).
     after_step (the EMA update) runs on every rank from the same synchronized weights, so it agrees too."""
     params = [p for g in opt.param_groups for p in g["params"]]
+    device = params[0].device
+    precision = resolve_precision(args.precision, device)
     loss_fn = distributed(loss_fn, modules)
+    print(f"precision: {precision}" + (" (bfloat16 autocast: matrix products in bf16; weights, optimizer and "
+                                       "attention in fp32)" if precision == "bf16" else ""), flush=True)
     progress.t0 = time.time()   # time per step excludes the set-up before the loop
     for step in range(start, n_steps):
         mult = cosine_lr(step, n_steps, args.warmup)
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * mult
-        loss, terms = loss_fn(step)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            loss, terms = loss_fn(step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
         opt.step()
         if after_step is not None:
             after_step(step)
-        progress.log(offset + step, terms, lr=opt.param_groups[0]["lr"])
+        progress.log(offset + step, terms, lr=opt.param_groups[0]["lr"], precision=precision)
     if os.environ.get("LARA_DUMP_RANKS"):   # tests only: every rank saves its weights to check that they agree
         torch.save([m.state_dict() for m in modules], os.path.join(os.environ["LARA_DUMP_RANKS"], f"rank{rank()}.pt"))
 
