@@ -34,7 +34,7 @@ import data
 import sim
 from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
                    count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
-from stage1_explicit import derangement, shuffle_images
+from stage1_explicit import cpu_has_bf16, derangement, shuffle_images
 from stage3_flow import dit_condition, dit_state, move_place
 
 
@@ -887,7 +887,7 @@ class FreeDiT:
 
 
 def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_steps=1):
-    """Forward+backward of a Stage I and a Stage II (k = 3) batch, the AdamW step of a Stage III run (fused and as a
+    """Forward+backward of a Stage I and a Stage II (k = 3) batch (in fp32 and under bf16 autocast), the AdamW step of a Stage III run (fused and as a
     loop), the parts of one action chunk, and one action chunk per inference mode (the modes interleaved, call by
     call, on the same observation).
     The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
@@ -909,11 +909,15 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
         batch = ds.batch(idx % len(ds))
         res[f"{name}_len"] = int(batch["tokens"].shape[1]) + model.cfg.n_vis + 1
 
-        def step():
+        def step(bf16=False):     # bf16: the forward under bfloat16 autocast, as training's --precision bf16
             model.zero_grad(set_to_none=True)
-            out = vlm_losses(model, batch)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                out = vlm_losses(model, batch)
             (out["L_cot"] + 0.1 * out["L_vis"] + out["L_act_dis"]).backward()
         res[f"{name}_fwd_bwd_ms"] = _median_ms(step, n)
+        res[f"{name}_fwd_bwd_bf16_ms"] = _median_ms(functools.partial(step, bf16=True), n)
+        res[f"{name}_bf16_over_fp32"] = res[f"{name}_fwd_bwd_bf16_ms"] / res[f"{name}_fwd_bwd_ms"]
+    res["cpu_has_bf16"] = cpu_has_bf16()     # what --precision auto reads: without it bf16 is emulated, and slow
     res["stage2_over_stage1"] = res["stage2_k3_fwd_bwd_ms"] / res["stage1_fwd_bwd_ms"]
     steps = optimizer_step_ms([*model.parameters(), *dit.parameters()], 5 * n)    # what a Stage III step updates
     res.update({f"adamw_step_{name}_ms": v for name, v in steps.items()})

@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 
 from model import (ACT, IMG, IMG_NEXT, PAD, STATE, TEXT, THINK, WORLD_UNIT, ActionExpert, DiTConfig, LaRAVLA,
-                   ModelConfig, euler_sample, flow_matching_loss, lara_attention_mask, sample_tau, vlm_losses,
+                   ModelConfig, attend, euler_sample, flow_matching_loss, lara_attention_mask, sample_tau, vlm_losses,
                    world_offsets)
 
 N_NEXT = 4
@@ -149,6 +149,21 @@ def test_ema_update_matches_formula_and_tau_one_is_identity():
     model.update_ema(tau=0.9)
     for b, o, p in zip(before, online, model.vision_ema.parameters()):
         assert torch.allclose(p, 0.9 * b + 0.1 * o, atol=1e-7)
+
+
+def test_attention_runs_in_fp32_under_the_training_bf16_autocast():
+    """model.attend: bf16 queries, keys and values on a CPU are attended in fp32 (torch's bf16 attention there is
+    the slow part of a bf16 step), so the result is fp32 and as close to fp32 attention as bf16 inputs allow."""
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 4, 10, 16) for _ in range(3))
+    mask = torch.ones(10, 10, dtype=torch.bool).tril()
+    ref = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = attend(q.bfloat16(), k.bfloat16(), v.bfloat16(), attn_mask=mask)
+        plain = F.scaled_dot_product_attention(q.bfloat16(), k.bfloat16(), v.bfloat16(), attn_mask=mask)
+    assert plain.dtype == torch.bfloat16 and out.dtype == torch.float32
+    assert (out - ref).abs().max() < 0.03
+    assert torch.equal(attend(q, k, v, attn_mask=mask), ref)          # fp32 in, the plain attention
 
 
 def test_euler_sampler_with_exact_velocity_reaches_target():

@@ -735,6 +735,29 @@ def test_a_question_batch_that_does_not_split_over_the_processes_is_refused(sim_
                               "--qa-batch", "3", "--steps", "1"])
 
 
+def test_bf16_precision_trains_under_autocast_and_says_so(sim_dataset, tmp_path, monkeypatch):
+    """--precision bf16 runs the forward passes under bfloat16 autocast: the same seed's losses move a little off
+    the fp32 run's (they would be equal if the autocast were off) and stay close to them; every metrics line says
+    which precision ran; 'auto' follows the CPU's bf16 flag; a wrong name stops the run before the data load."""
+    runs = {}
+    for p in ("fp32", "bf16"):
+        out = str(tmp_path / p)
+        stage1_explicit.main(["--data", sim_dataset, "--out", out, "--steps", "6", "--log-every", "2", "--quick",
+                              "--precision", p])
+        runs[p] = metrics(out)
+        assert {r["precision"] for r in runs[p]} == {p}
+    a, b = (np.array([r["L_cot"] for r in runs[p]]) for p in ("fp32", "bf16"))
+    assert not np.array_equal(a, b)
+    assert np.allclose(a, b, rtol=0.05)
+    cpu = torch.device("cpu")
+    for flag, want in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(stage1_explicit, "cpu_has_bf16", lambda: flag)
+        assert stage1_explicit.resolve_precision("auto", cpu) == want
+        assert stage1_explicit.resolve_precision("fp32", cpu) == "fp32"
+    with pytest.raises(SystemExit, match="--precision 'fp16'"):
+        stage1_explicit.main(["--data", "no/such.npz", "--out", str(tmp_path / "x"), "--precision", "fp16"])
+
+
 @pytest.mark.parametrize("script", [stage1_explicit, stage2_curriculum, stage3_flow])
 def test_help_explains_every_flag(script, capsys):
     """--help prints the docstring of every config field (a % in a docstring once made argparse crash on it)."""
