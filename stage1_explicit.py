@@ -66,10 +66,10 @@ class TrainArgs:
     threads: int = 2
     """torch CPU threads"""
     precision: str = "auto"
-    """'bf16': the forward passes under bfloat16 autocast (matrix products in bf16, the weights, the optimizer and the
-    attention in fp32; not in the paper's text, as its GPUs' usual mixed precision); 'fp32'; 'auto': bf16 on a CUDA
-    device that has it and on a CPU with native bf16 arithmetic (AVX512-BF16 or AMX), where a step takes about
-    two-thirds of the fp32 time (eval.py --bench-model), fp32 elsewhere"""
+    """'bf16': the forward passes under bfloat16 autocast (matrix products in bf16; the weights, the optimizer and the
+    attention in fp32; the paper does not state its precision); 'fp32'; 'auto': bf16 on a CUDA device that has it and
+    on a CPU with native bf16 arithmetic (AVX512-BF16 or AMX), where a step takes about two-thirds of the fp32 time
+    (eval.py --bench-model), fp32 elsewhere"""
     log_every: int = 50
     """print a progress line and append metrics every this many steps"""
     resume: bool = False
