@@ -887,9 +887,9 @@ class FreeDiT:
 
 
 def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_steps=1):
-    """Forward+backward of a Stage I and a Stage II (k = 3) batch (in fp32 and under bf16 autocast), the AdamW step of a Stage III run (fused and as a
-    loop), the parts of one action chunk, and one action chunk per inference mode (the modes interleaved, call by
-    call, on the same observation).
+    """Forward+backward of a Stage I and a Stage II (k = 3) batch (in fp32 and under bf16 autocast), the AdamW step
+    of a Stage III run (fused and as a loop), the parts of one action chunk, and one action chunk per inference mode
+    (the modes interleaved, call by call, on the same observation).
     The untrained model never emits <img_next>, so explicit decoding runs for exactly the dataset's mean CoT length
     and FAST decoding for its mean FAST length: the real token counts of a trained model. flow_steps: the DiT's
     Euler steps per chunk (eval.FLOW_STEPS, what Policy takes). Like eval.Policy, the modes get the instruction's FiLM

@@ -548,8 +548,8 @@ def write_summary(rec, B, root, robust):
     abl = ablation_tables(root)
     out += ["## Ablation: forms of CoT supervision (the main run's budget)", "",
             "Each variant is trained by `python eval.py --ablation NAME`, not by the pipeline (about 20 minutes "
-            "each on the Zen 5 in bf16, an hour on the Zen 3 in fp32): the main run's steps, Stage II for the latent text variants only, and Stage III with "
-            "`--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
+            "each on the Zen 5 in bf16, an hour on the Zen 3 in fp32): the main run's steps, Stage II for the latent "
+            "text variants only, and Stage III with `--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
             "the DiT, without the grasp check. The text-CoT variant, which writes its CoT at inference, keeps "
             "`L_cot` on its explicit sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets "
             "the CoT), and those sequences end its CoT with \" Action:\", where its decoder stops. The pipeline "
