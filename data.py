@@ -918,8 +918,9 @@ class SequenceDataset:
     def __len__(self):
         return len(self.index)
 
-    def __getitem__(self, i):
-        """One sample: the prompt ids, and the rest of the sequence with its types, masks and roles."""
+    def __getitem__(self, i, drop_cot=False):
+        """One sample: the prompt ids, and the rest of the sequence with its types, masks and roles. drop_cot: leave the
+        explicit CoT text out (stage1_explicit.py --cot-drop), so that the img_next and action tokens follow the " @ "."""
         t, tok = int(self.index[i]), self.tok
         ids, types, cot, act, role = [], [], [], [], []
 
@@ -934,7 +935,7 @@ class SequenceDataset:
             add([tok.start_think_id], TEXT)
             add([tok.think_id] * self.n_think, THINK, r=list(range(1, self.n_think + 1)))  # latent j replaces part j
             add([tok.end_think_id], TEXT)
-        for j in self.explicit:
+        for j in () if drop_cot else self.explicit:
             add(self.parts[j][t], TEXT, is_cot=True, r=j + 1)
         end_of_cot = len(ids)        # the first token after the explicit text is the end-of-CoT target
         if self.img_next:
@@ -944,7 +945,7 @@ class SequenceDataset:
             add(self.fast_ids[t] + [tok.eos_id], ACT, is_act=True)
         elif self.explicit and not self.img_next:
             add(self.action_text, TEXT)   # the end of the CoT, where the explicit decoder stops (model.generate)
-        if self.explicit and end_of_cot < len(ids):
+        if self.explicit and not drop_cot and end_of_cot < len(ids):
             cot[end_of_cot] = True
         return {"prefix": self.prompt(t), "tokens": ids, "types": types, "cot_mask": cot,
                 "act_mask": act, "role": role, "image": self.images[t], "image_next": self.images[self.future[t]],
@@ -960,12 +961,17 @@ class SequenceDataset:
             self.prefixes[e, m] = prompt_ids(self.tok, self.data["instructions"][e], m)
         return self.prefixes[e, m]
 
-    def batch(self, idx):
-        return collate([self[int(i)] for i in idx], self.tok.pad_id)
+    def batch(self, idx, drop_cot=None):
+        """The samples idx collated; drop_cot: a bool per sample, True for those whose CoT text is left out."""
+        drop = np.zeros(len(idx), bool) if drop_cot is None else drop_cot
+        return collate([self.__getitem__(int(i), bool(d)) for i, d in zip(idx, drop)], self.tok.pad_id)
+
+    def random_indices(self, n, seed=0):
+        """n distinct sample indices chosen by a seeded generator: the fixed batch of the diagnostics."""
+        return np.random.default_rng(seed).choice(len(self), min(n, len(self)), replace=False)
 
     def random_batch(self, n, seed=0):
-        """A batch of n distinct samples chosen by a seeded generator: the fixed batch of the diagnostics."""
-        return self.batch(np.random.default_rng(seed).choice(len(self), min(n, len(self)), replace=False))
+        return self.batch(self.random_indices(n, seed))
 
 
 def collate(samples, pad_id=0):

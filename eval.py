@@ -660,6 +660,9 @@ class Args:
     BBox IoU and which target the t = 0 Subtask names"""
     data: str = "data/single.npz,data/long.npz"
     """dataset file(s) for --grounding's image reliance"""
+    reliance_draws: int = 1
+    """with --grounding: the image reliance's means over this many batches of 128 training samples, with the standard
+    error of each loss's rise"""
     place_gain: bool = False
     """for a --box-head --place-box Stage III --ckpt: how hard its DiT steers toward where it is told to set the
     target down, against the expert, on frames of the carry and the lowering in the `long` file of --data
@@ -755,8 +758,9 @@ def main(argv=None):
         print(f"{args.ckpt}: L_act_con " + ", ".join(f"{k} {v:.3f}" for k, v in res.items()))
         return res
     if args.grounding:
-        for k, v in image_reliance(args.ckpt, args.data).items():
-            print(f"{k}: own images {v['own']:.3f}, shuffled {v['shuffled']:.3f} ({v['shuffled'] / v['own']:.2f}x)")
+        for k, v in image_reliance(args.ckpt, args.data, draws=args.reliance_draws).items():
+            se = f", rise {v['shuffled'] - v['own']:+.4f} (s.e. {v['rise_se']:.4f})" if "rise_se" in v else ""
+            print(f"{k}: own images {v['own']:.4f}, shuffled {v['shuffled']:.4f} ({v['shuffled'] / v['own']:.2f}x{se})")
         explicit = Policy(args.ckpt, mode="explicit")
         start = data.EVAL_SEED_START + args.seed
         for k, v in bbox_at_start(explicit, args.suite, args.episodes, args.split, start).items():

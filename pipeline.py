@@ -29,7 +29,7 @@ from eval import (EXEC_HORIZON, FLOW_STEPS, GRASP_TOL, LIFT_Z, LONG_CAUSES, LONG
                   PAPER_IMAGE, REGRASP, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
                   perturbations, rollout_strip, success_rate, trained_mode)
 from model import N_THINK, STAGES, load_checkpoint
-from stage1_explicit import image_reliance
+from stage1_explicit import NO_COT_TEXT, image_reliance
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -60,6 +60,7 @@ class Budget:
     latency_calls: int = 50
     bbox_eval: int = 100            # evaluation seeds for the t = 0 BBox IoU
     reliance_samples: int = 128     # training samples for the image reliance of the Stage I model
+    reliance_draws: int = 8         # batches of them it averages, with the standard error of each rise
     max_steps: int = 0              # episode step limit (0: the suite's own, sim.MAX_STEPS)
     quick: bool = False
 
@@ -67,7 +68,7 @@ class Budget:
 QUICK_BUDGET = Budget(single_episodes=6, long_episodes=3, s1=8, b1=8, s2=3, s3=8, b3=8, box_fresh3=4, procs1=1,
                       procs2=1, procs3=1, erank_side_by_side=False,
                       eval_single=2, eval_long=1, eval_holdout=1, eval_modes=1, erank_s1=4, robust_eval=1,
-                      latency_calls=3, bbox_eval=2, reliance_samples=16, max_steps=16,
+                      latency_calls=3, bbox_eval=2, reliance_samples=16, reliance_draws=2, max_steps=16,
                       quick=True)
 
 
@@ -207,7 +208,7 @@ def pipeline(args):
     train_path = train_data(root)
     erank = {name: effective_rank(collect_latents(ck, train_path, 64)["img_next"])
              for name, ck in ema_stage1s(root, B, timer, args.threads).items()}
-    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples)
+    reliance = image_reliance(f"{runs}/stage1/ckpt.pt", train_path, B.reliance_samples, draws=B.reliance_draws)
     explicit = Policy(f"{runs}/stage1/ckpt.pt", mode="explicit")
     grounding = timer.run("grounding: BBox at t = 0", bbox_at_start, explicit, "single", B.bbox_eval,
                           seed_start=seed0)
@@ -558,13 +559,18 @@ def write_summary(rec, B, root, robust):
             "--train-seed k`, has a row for that run below its own); success % [95% CI] (n), evaluation seeds from "
             f"{data.EVAL_SEED_START}.", "", abl[0], "",
             "## CoT supervision vs inference-time reasoning (the same runs)", "", abl[1], ""]
+    draws = 1 + all("rise_se" in v for v in rec["reliance"].values()) * (B.reliance_draws - 1)
     out += ["## Does the policy look at the image?", "",
             f"The main Stage I model's losses on {B.reliance_samples} training samples with their own images and "
             "with the images shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and "
-            "L_reasoning are L_cot's parts. A loss that rises with shuffled images is one that the image answers "
+            "L_reasoning are L_cot's parts" + (f", and {NO_COT_TEXT} is L_act_dis on the same samples with their CoT "
+                                               "text left out" if NO_COT_TEXT in rec["reliance"] else "") +
+            (f"; the means over {draws} batches of them, with the standard error of each rise over the batches"
+             if draws > 1 else "") + ". A loss that rises with shuffled images is one that the image answers "
             "(`stage1_explicit.image_reliance`, also printed at the end of every Stage I run):", "",
-            md_table(["loss", "own images", "shuffled images", "shuffled / own"],
-                     [(k, f"{v['own']:.3f}", f"{v['shuffled']:.3f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
+            md_table(["loss", "own images", "shuffled images", "shuffled / own"] + ["rise (s.e.)"] * (draws > 1),
+                     [(k, f"{v['own']:.4f}", f"{v['shuffled']:.4f}", f"{v['shuffled'] / max(v['own'], 1e-9):.2f}")
+                      + ((f"{v['shuffled'] - v['own']:+.4f} ({v['rise_se']:.4f})",) if draws > 1 else ())
                       for k, v in rec['reliance'].items()]), "",
             "Grounding before anything has moved (`diagnostics.bbox_at_start`): on "
             f"{rec['grounding']['target']['n']} evaluation "

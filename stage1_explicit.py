@@ -115,6 +115,11 @@ class Args(TrainArgs):
     from the robot's own opening and commands, data.ReleaseMemory), in the demonstrations and in the fresh scenes
     whose first target is placed, so that in `long` the VLM can tell which named target is current (not in the
     paper; EXPERIMENTS.md, sixteenth round); Stages II and III keep it (--no-memory-prompt: the instruction alone)"""
+    cot_drop: float = 0.25
+    """each sample's chance of coming without its CoT text: the img_next and action tokens follow the prompt, so on
+    those samples only the image tells the action tokens where to go; without it the Reasoning text ("it is moving
+    left") tells them, and their loss does not rise with shuffled images (not in the paper; EXPERIMENTS.md,
+    thirty-eighth round; 0: off)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -303,10 +308,13 @@ class Sampler:
     """Random batches of a data.SequenceDataset from a seeded generator (the same seed gives the same batches).
 
     batch_size is the global batch: under torchrun every rank draws the same indices and keeps its own slice of
-    batch_size / world_size of them, so N processes together see the samples one process would."""
+    batch_size / world_size of them, so N processes together see the samples one process would. cot_drop: each
+    sample's chance of coming without its CoT text (Stage I's --cot-drop)."""
 
-    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4, first_frac=0.0):
-        self.dataset, self.batch_size = dataset, batch_size
+    def __init__(self, dataset, batch_size, seed, early_frac=0.0, early_steps=4, first_frac=0.0, cot_drop=0.0):
+        if not 0.0 <= cot_drop < 1.0:
+            raise ValueError(f"cot_drop {cot_drop}: a share in [0, 1)")
+        self.dataset, self.batch_size, self.cot_drop = dataset, batch_size, cot_drop
         self.rng = np.random.default_rng(seed)
         self.pools = []      # (rows, frames): the first rows of every batch are drawn from these frames only
         n_early, n_first = int(round(early_frac * batch_size)), int(round(first_frac * batch_size))
@@ -322,16 +330,22 @@ class Sampler:
 
     def indices(self):
         """The dataset indices of this rank's next batch."""
+        return self.draw()[0]
+
+    def draw(self):
+        """This rank's next batch: its dataset indices, and which of them drop their CoT text (None: none do)."""
         idx = self.rng.integers(0, len(self.dataset), self.batch_size)     # the same on every rank
         row = 0
         for n_rows, frames in self.pools:
             idx[row:row + n_rows] = frames[self.rng.integers(0, len(frames), n_rows)]
             row += n_rows
+        drop = self.rng.random(self.batch_size) < self.cot_drop if self.cot_drop else None
         n = self.batch_size // world_size()
-        return idx[rank() * n:(rank() + 1) * n]
+        mine = slice(rank() * n, (rank() + 1) * n)
+        return idx[mine], None if drop is None else drop[mine]
 
     def __call__(self):
-        return self.dataset.batch(self.indices())
+        return self.dataset.batch(*self.draw())
 
 
 class Progress:
@@ -460,14 +474,20 @@ def shuffle_images(batch, seed=0):
     return {**batch, "image": batch["image"][perm], "image_next": batch["image_next"][perm]}
 
 
+NO_COT_TEXT = "L_act_dis without CoT text"     # image_reliance's key: the action tokens with the CoT text left out
+
+
 @torch.no_grad()
-def image_reliance(ck, dataset, n=128, seed=0):
+def image_reliance(ck, dataset, n=128, seed=0, draws=1):
     """Does the model look at the image? Its Stage I losses on n samples with their own images and with the images
     shuffled across the batch (instruction, state and CoT text kept): L_cot, each CoT part's share (L_subtask, L_bbox,
-    L_reasoning) and L_act_dis. Equal numbers mean the image is ignored; a loss that rises with shuffled images is one
-    the image answers. ck: a checkpoint path or dict, or a (model, tok, fast, data_config) tuple (Stage I's log);
-    dataset: a path, a loaded dataset, or a data.GroundingQuestions (then n questions about fresh scenes). A model
-    trained without CoT (--cot none) is scored on its own sequences, by L_act_dis alone."""
+    L_reasoning) and L_act_dis; and L_act_dis on the same samples with their CoT text left out (NO_COT_TEXT, as
+    --cot-drop trains them), where no Reasoning text tells the action tokens the motion. Equal numbers mean the image
+    is ignored; a loss that rises with shuffled images is one the image answers. ck: a checkpoint path or dict, or a
+    (model, tok, fast, data_config) tuple (Stage I's log); dataset: a path, a loaded dataset, or a
+    data.GroundingQuestions (then n questions about fresh scenes). A model trained without CoT (--cot none) is scored
+    on its own sequences, by L_act_dis alone. draws > 1: the means over that many batches (seeds seed, seed + 1, ...),
+    each value with "rise_se", the standard error of its rise (shuffled - own) over the draws."""
     if isinstance(ck, tuple):
         model, tok, fast, dcfg = ck
     else:
@@ -476,18 +496,39 @@ def image_reliance(ck, dataset, n=128, seed=0):
     mode = cot_mode(dcfg)          # a --cot none model is measured on its own sequences
     was_training = model.training
     model.eval()
-    if isinstance(dataset, data.GroundingQuestions):     # questions about fresh scenes: nothing to memorise
-        b = dataset.batch(n)
-    else:
+    device = next(model.parameters()).device
+    questions = isinstance(dataset, data.GroundingQuestions)
+    if not questions:
         d = data.load_dataset(dataset) if isinstance(dataset, str) else dataset
         ds = data.SequenceDataset(d, tok, fast, mode=mode, img_next=dcfg["img_next"],
                                   horizon=dcfg["horizon"], memory_prompt=dcfg.get("memory_prompt", False))
-        b = ds.random_batch(n, seed)
-    b = {k: v.to(next(model.parameters()).device) for k, v in b.items()}
-    own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, seed))
-    model.train(was_training)
     keys = ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if mode == "stage1" else ("L_act_dis",)
-    return {k: {"own": own[k].item(), "shuffled": shuf[k].item()} for k in keys if k in own}
+    rows = []
+    for s in range(seed, seed + draws):
+        batches = {}
+        if questions:             # questions about fresh scenes: nothing to memorise
+            batches[None] = dataset.batch(n)
+        else:
+            idx = ds.random_indices(n, s)
+            batches[None] = ds.batch(idx)
+            if mode == "stage1":
+                batches[NO_COT_TEXT] = ds.batch(idx, np.ones(len(idx), bool))
+        row = {}
+        for which, b in batches.items():
+            b = {k: v.to(device) for k, v in b.items()}
+            own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, s))
+            for k in (keys if which is None else ("L_act_dis",)):
+                if k in own:
+                    row[k if which is None else which] = (own[k].item(), shuf[k].item())
+        rows.append(row)
+    model.train(was_training)
+    out = {}
+    for k in rows[0]:
+        v = np.array([r[k] for r in rows])                  # (draws, 2): own, shuffled
+        out[k] = {"own": float(v[:, 0].mean()), "shuffled": float(v[:, 1].mean())}
+        if draws > 1:
+            out[k]["rise_se"] = float((v[:, 1] - v[:, 0]).std(ddof=1) / np.sqrt(draws))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -528,7 +569,8 @@ def main(argv=None):
     if differ:                   # a resumed run must go on with the sequences it trained on
         raise SystemExit(f"--resume: {ckpt_path} was trained with {differ}; resume with the same data flags")
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
-    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac)
+    sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac,
+                     args.cot_drop)
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,
                                         placed=args.qa_placed, pairs=args.qa_pairs,
                                         memory_prompt=args.memory_prompt,

@@ -727,6 +727,36 @@ def test_first_frac_fills_its_share_of_each_batch_with_the_first_targets_frames(
         Sampler(data.SequenceDataset(single, tok, fast, mode="stage1"), 16, 0, first_frac=0.25)
 
 
+def test_cot_drop_leaves_the_cot_text_out_of_its_share_of_the_samples_and_nothing_else(single):
+    """Sampler(cot_drop): a dropped sample is its full sample minus the CoT text (no CoT targets, no CoT roles), with
+    the same prompt, img_next and action tokens; the others are untouched; about cot_drop of the samples drop it; at 0
+    the batches are exactly those of before; a share outside [0, 1) is refused."""
+    from stage1_explicit import Sampler
+    tok, fast = data.build_tokenizers(single)
+    ds = data.SequenceDataset(single, tok, fast, mode="stage1")
+    plain, off, on = Sampler(ds, 16, seed=5), Sampler(ds, 16, seed=5, cot_drop=0.0), Sampler(ds, 16, seed=5, cot_drop=0.5)
+    idx, drop = on.draw()
+    assert np.array_equal(idx, plain.indices()) and drop.dtype == bool
+    a, b = off(), Sampler(ds, 16, seed=5)()
+    assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
+    for i, d in zip(idx, drop):
+        full, got = ds[int(i)], ds.__getitem__(int(i), drop_cot=bool(d))
+        assert got["prefix"] == full["prefix"]
+        if not d:
+            assert got["tokens"] == full["tokens"] and got["cot_mask"] == full["cot_mask"]
+            continue
+        assert not any(got["cot_mask"]) and not any(got["role"])
+        cot = np.asarray(full["role"]) > 0          # the CoT parts' tokens (their end-of-CoT target is not text)
+        assert got["tokens"] == [t for t, c in zip(full["tokens"], cot) if not c]
+        assert got["act_mask"] == [m for m, c in zip(full["act_mask"], cot) if not c] and any(got["act_mask"])
+    shares = [on.draw()[1].mean() for _ in range(50)]
+    assert 0.4 < np.mean(shares) < 0.6
+    batch = on()
+    assert batch["tokens"].shape[0] == 16
+    with pytest.raises(ValueError, match="share"):
+        Sampler(ds, 16, 0, cot_drop=1.0)
+
+
 def test_random_shift_moves_each_image_by_at_most_k_pixels_and_keeps_its_content():
     """Every shifted image is the k-pixel edge-padded original cropped back at some offset in [-k, k]; the offsets
     differ across the batch; k = 0 returns the images untouched."""

@@ -6,9 +6,11 @@ import struct
 import zlib
 
 import numpy as np
+import pytest
 
 import diagnostics as dg
 import eval as ev
+from stage1_explicit import NO_COT_TEXT
 
 
 def test_gaussian_kernel_is_normalised_with_the_stated_sigma():
@@ -96,13 +98,28 @@ def test_image_reliance_is_equal_for_a_blind_model_and_differs_for_one_that_look
             if p.dim() > 1:
                 p.normal_(0, 0.3)
     looks = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=32)
-    assert set(looks) == {"L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis"}
+    assert set(looks) == {"L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis", NO_COT_TEXT}
+    assert looks[NO_COT_TEXT]["own"] != looks["L_act_dis"]["own"]      # other sequences: the CoT text left out
     assert all(abs(v["own"] - v["shuffled"]) > 1e-4 for v in looks.values())
     with torch.no_grad():            # a blind encoder: every image gives the same visual tokens
         model.vision.proj[0].weight.zero_()
         model.vision.proj[0].bias.zero_()
     blind = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=32)
     assert all(abs(v["own"] - v["shuffled"]) < 1e-6 for v in blind.values())
+
+
+def test_image_reliance_over_draws_is_the_mean_of_single_draws_with_the_rises_standard_error(sim_dataset):
+    """draws=k averages the single-draw values of seeds 0 .. k-1 and gives each rise's standard error over them."""
+    import numpy as np
+    model, tok, fast, dcfg = _tiny_vlm(sim_dataset)
+    one = [ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=8, seed=s) for s in range(3)]
+    three = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=8, draws=3)
+    assert set(three) == set(one[0]) and all("rise_se" not in v for v in one[0].values())
+    for k, v in three.items():
+        rises = [o[k]["shuffled"] - o[k]["own"] for o in one]
+        assert v["own"] == pytest.approx(np.mean([o[k]["own"] for o in one]), abs=1e-6)
+        assert v["shuffled"] == pytest.approx(np.mean([o[k]["shuffled"] for o in one]), abs=1e-6)
+        assert v["rise_se"] == pytest.approx(np.std(rises, ddof=1) / np.sqrt(3), abs=1e-6)
 
 
 def test_action_reliance_tells_which_inputs_the_dit_uses(sim_dataset):

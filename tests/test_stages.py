@@ -308,12 +308,12 @@ def test_stage3_box_head_reads_the_boxes_off_the_vlm_and_only_l_box_trains_it(si
     from model import ActionExpert, DiTConfig, build_model, flow_matching_loss, load_tokenizers
     out = str(tmp_path / "boxes")
     stage3_flow.main(["--data", sim_dataset, "--init", os.path.join(stage2_run, "ckpt.pt"), "--out", out,
-                      "--steps", "40", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
+                      "--steps", "60", "--batch-size", "8", "--dit-d-model", "32", "--dit-layers", "2",
                       "--log-every", "10", "--lr", "3e-3", "--dit-lr", "3e-3", "--box-head", "--no-place-box",
                       "--box-placed", "0"])        # the container's box (the place box: the box-teacher test below)
     first, last = first_last(metrics(out), "L_box", n=1)
-    # a fifth off in 40 steps: 0.150 -> 0.114 on an AMD EPYC, lower on an Intel Xeon (the same seeds; the two CPUs
-    # add up the matrix products in other orders). The same run with --w-box 0, L_box untrained: 0.182 -> 0.193
+    # 60 steps: 0.138 -> 0.081 on an AMD EPYC (Zen 5) with Stage I's --cot-drop 0.25; at 40 steps 0.74x in one run
+    # and 0.82x under pytest, too near the fifth asked for. The same run with --w-box 0, L_box untrained: 0.185 -> 0.193
     assert last < 0.8 * first, (first, last)
     ck = load_checkpoint(os.path.join(out, "ckpt.pt"), "stage3")
     assert ck["dit_config"]["box_head"] and tuple(ck["dit_config"]["state_cols"]) == (0, 1, 2, 3)
