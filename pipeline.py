@@ -437,7 +437,8 @@ def write_results(root, update=True):
         raise SystemExit(f"{path} was written by an older pipeline, without {', '.join(sorted(missing))}: run python "
                          "eval.py --pipeline again")
     robust = {(p, q): r for p, q, r in rec["robust"]}
-    before = {"fumble_single": 0, "fumble_long": 0}     # a record from before the recovery episodes had none
+    before = {"fumble_single": 0, "fumble_long": 0,     # a record from before the recovery episodes had none
+              "reliance_draws": 1}                      # or from before the reliance averaged over draws
     B = Budget(**{**before, **{f.name: rec["budget"][f.name] for f in fields(Budget) if f.name in rec["budget"]}})
     summary = write_summary(rec, B, root, robust)
     with open(f"{root}/results/summary.md", "w") as f:
