@@ -119,7 +119,7 @@ class Args(TrainArgs):
     """each sample's chance of coming without its CoT text: the img_next and action tokens follow the prompt, so on
     those samples only the image tells the action tokens where to go; without it the Reasoning text ("it is moving
     left") tells them, and their loss does not rise with shuffled images (not in the paper; EXPERIMENTS.md,
-    thirty-eighth round; 0: off)"""
+    thirty-eighth round; 0: off; no effect with --cot none)"""
     early_frac: float = 0.0
     """share of each batch drawn from the first early_steps frames of an episode, before the gripper has moved"""
     early_steps: int = 4
@@ -570,7 +570,7 @@ def main(argv=None):
         raise SystemExit(f"--resume: {ckpt_path} was trained with {differ}; resume with the same data flags")
     dataset = build_dataset(args.data, stage1_mode(args), tok, fast, data_config(args))
     sample = Sampler(dataset, args.batch_size, args.seed + start, args.early_frac, args.early_steps, args.first_frac,
-                     args.cot_drop)
+                     args.cot_drop if args.cot == "explicit" else 0.0)     # --cot none: no text to drop
     questions = data.GroundingQuestions(tok, block=rank(), seed=args.seed + start, task=args.qa_task,
                                         placed=args.qa_placed, pairs=args.qa_pairs,
                                         memory_prompt=args.memory_prompt,
