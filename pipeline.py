@@ -560,7 +560,7 @@ def write_summary(rec, B, root, robust):
             "--train-seed k`, has a row for that run below its own); success % [95% CI] (n), evaluation seeds from "
             f"{data.EVAL_SEED_START}.", "", abl[0], "",
             "## CoT supervision vs inference-time reasoning (the same runs)", "", abl[1], ""]
-    draws = 1 + all("rise_se" in v for v in rec["reliance"].values()) * (B.reliance_draws - 1)
+    draws = B.reliance_draws if all("rise_se" in v for v in rec["reliance"].values()) else 1
     out += ["## Does the policy look at the image?", "",
             f"The main Stage I model's losses on {B.reliance_samples} training samples with their own images and "
             "with the images shuffled across the batch (instruction, state and CoT text kept); L_subtask, L_bbox and "
