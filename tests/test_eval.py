@@ -110,7 +110,6 @@ def test_image_reliance_is_equal_for_a_blind_model_and_differs_for_one_that_look
 
 def test_image_reliance_over_draws_is_the_mean_of_single_draws_with_the_rises_standard_error(sim_dataset):
     """draws=k averages the single-draw values of seeds 0 .. k-1 and gives each rise's standard error over them."""
-    import numpy as np
     model, tok, fast, dcfg = _tiny_vlm(sim_dataset)
     one = [ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=8, seed=s) for s in range(3)]
     three = ev.image_reliance((model, tok, fast, dcfg), sim_dataset, n=8, draws=3)
