@@ -505,21 +505,19 @@ def image_reliance(ck, dataset, n=128, seed=0, draws=1):
     keys = ("L_cot", "L_subtask", "L_bbox", "L_reasoning", "L_act_dis") if mode == "stage1" else ("L_act_dis",)
     rows = []
     for s in range(seed, seed + draws):
-        batches = {}
+        # (batch, {loss: the name it is reported under}) pairs of this draw
         if questions:             # questions about fresh scenes: nothing to memorise
-            batches[None] = dataset.batch(n)
+            batches = [(dataset.batch(n), {k: k for k in keys})]
         else:
             idx = ds.random_indices(n, s)
-            batches[None] = ds.batch(idx)
+            batches = [(ds.batch(idx), {k: k for k in keys})]
             if mode == "stage1":
-                batches[NO_COT_TEXT] = ds.batch(idx, np.ones(len(idx), bool))
+                batches.append((ds.batch(idx, np.ones(len(idx), bool)), {"L_act_dis": NO_COT_TEXT}))
         row = {}
-        for which, b in batches.items():
+        for b, names in batches:
             b = {k: v.to(device) for k, v in b.items()}
             own, shuf = vlm_losses(model, b), vlm_losses(model, shuffle_images(b, s))
-            for k in (keys if which is None else ("L_act_dis",)):
-                if k in own:
-                    row[k if which is None else which] = (own[k].item(), shuf[k].item())
+            row.update({name: (own[k].item(), shuf[k].item()) for k, name in names.items() if k in own})
         rows.append(row)
     model.train(was_training)
     out = {}
