@@ -30,7 +30,7 @@ meet. Training data leave out sim.HOLDOUT's combinations (split "train") so that
 
     python data.py --suite single --out data/single.npz    # 2400 episodes: collect, annotate, write one .npz
     python data.py --fast-report data/single.npz                         # FAST tokens per chunk vs H x D
-    python data.py --bench-batch data/single.npz                         # time to build a batch of 32
+    python data.py --bench-batch data/single.npz                         # time to load, and to build a batch of 32
 """
 import argparse
 import collections
@@ -38,6 +38,7 @@ import itertools
 import multiprocessing
 import os
 import time
+import zipfile
 
 import numpy as np
 import torch
@@ -490,7 +491,15 @@ def load_dataset(path):
     stats = [os.stat(p) for p in paths]
     key = tuple((os.path.abspath(p), st.st_size, st.st_mtime_ns) for p, st in zip(paths, stats))
     if key not in _LOADED:
-        d = merge_datasets([_load_file(p) for p in paths]) if len(paths) > 1 else _load_file(paths[0])
+        # the images of all the files are decompressed straight into one array: no second copy of them to merge, and
+        # in a fifth of np.load's time (EXPERIMENTS.md, fortieth round)
+        shapes = [_member_shape(p, "images") for p in paths]
+        images = np.empty((sum(s[0] for s in shapes),) + tuple(shapes[0][1:]), np.uint8)
+        ds, at = [], 0
+        for p in paths:
+            ds.append(_load_file(p, images[at:]))
+            at += len(ds[-1]["images"])
+        d = merge_datasets(ds, images=images) if len(ds) > 1 else ds[0]
         for a in d.values():
             a.setflags(write=False)
         while len(_LOADED) >= 2:                      # the images are about 2 GB for the pipeline's two files
@@ -499,11 +508,54 @@ def load_dataset(path):
     return dict(_LOADED[key])
 
 
-def _load_file(path):
-    """The arrays of one dataset file that load_dataset has found to exist, checked for version and completeness."""
+def _member_shape(path, name):
+    """The shape of one array of a dataset file, read from its header alone; (0,) where the file has no such array
+    or cannot be read (_load_file then says what is wrong with it)."""
+    try:
+        with zipfile.ZipFile(path) as zf, zf.open(name + ".npy") as f:
+            return _npy_header(f)[0]
+    except Exception:
+        return (0,)
+
+
+def _npy_header(f):
+    """(shape, dtype) from the header of an .npy stream, which it leaves at the first byte of the data."""
+    version = np.lib.format.read_magic(f)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read(f)
+    if fortran:
+        raise ValueError("a Fortran-ordered array")
+    return shape, dtype
+
+
+def _read_images(path, out, chunk=1 << 24):
+    """Decompress the images of a dataset file into the front of out (uint8, the file's frames fit in it) in chunks
+    of 16 MB, so that no temporary as large as the images is made; returns the filled part of out."""
+    with zipfile.ZipFile(path) as zf, zf.open("images.npy") as f:
+        shape, dtype = _npy_header(f)
+        if dtype != np.uint8 or shape[1:] != out.shape[1:] or shape[0] > len(out):
+            raise ValueError(f"images of shape {shape} and type {dtype}, not uint8 frames of {out.shape[1:]}")
+        part = out[:shape[0]]
+        flat, at = memoryview(part.reshape(-1)), 0
+        while at < len(flat):
+            n = f.readinto(flat[at:at + chunk])
+            if not n:
+                raise ValueError(f"images.npy ends after {at} of {len(flat)} bytes")
+            at += n
+        if f.read(1):                 # (zipfile checks the member's CRC as its last byte is read, as for np.load)
+            raise ValueError(f"images.npy holds more than the {shape} of its header")
+    return part
+
+
+def _load_file(path, images=None):
+    """The arrays of one dataset file that load_dataset has found to exist, checked for version and completeness.
+    images: an array to decompress the file's images into (load_dataset's merged one), instead of a new one."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
+            d = {k: z[k] for k in z.files if images is None or k != "images"}
+            fill = images is not None and "images" in z.files      # (a file without images fails the check below)
+        if fill:
+            d["images"] = _read_images(path, images)
     except Exception as e:  # zip, zlib, header and pickle errors all mean the same thing here
         raise ValueError(f"dataset {path} is corrupt or truncated ({type(e).__name__}: {e}): "
                          f"{regenerate_hint(path)}") from None
@@ -523,10 +575,14 @@ def _load_file(path):
     return d
 
 
-def merge_datasets(ds):
+def merge_datasets(ds, images=None):
     """Concatenate loaded datasets (e.g. the single and long suites) episode by episode. Per-target arrays of the
-    single suite (one target) are padded to the long suite's two targets with NaN (numbers) or "" (names)."""
+    single suite (one target) are padded to the long suite's two targets with NaN (numbers) or "" (names).
+    images: the images of all of them, already in one array (load_dataset reads them into it)."""
     def cat(key):
+        if key == "images" and images is not None:
+            assert len(images) == sum(len(d["images"]) for d in ds)
+            return images
         arrays = [d[key] for d in ds]
         if arrays[0].ndim < 2 or key in ("images", "release_start"):     # not per target
             return np.concatenate(arrays)
@@ -1047,10 +1103,17 @@ def fast_report(path, horizon=HORIZON):
 
 
 BATCH_TARGET_MS = 20.0     # a batch of 32 must cost far less than a training step (about 150-350 ms on 2 cores)
+LOAD_MEMORY_TARGET = 1.2   # loading a dataset (several files merged) holds its arrays once, not twice over
 
 
 def bench_batch(path, batch_size=32, n=200):
+    import resource
+    peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024      # bytes (Linux counts in KiB)
+    t0, before = time.perf_counter(), peak()
     d = load_dataset(path)
+    grown, size = peak() - before, sum(a.nbytes for a in d.values())
+    print(f"load: {time.perf_counter() - t0:.1f} s; peak memory +{grown / 1e9:.2f} GB for {size / 1e9:.2f} GB of arrays "
+          f"(target <= {LOAD_MEMORY_TARGET}x: {'met' if grown <= LOAD_MEMORY_TARGET * size else 'NOT met'})")
     tok, fast = build_tokenizers(d)
     rng = np.random.default_rng(0)
     for mode in ("stage1", ("stage2", 2), "stage3"):
@@ -1087,7 +1150,7 @@ def main(argv=None):
     p.add_argument("--split", default="train", choices=["train", "all"],
                    help="train: leave out sim.HOLDOUT's combinations; all: no hold-out")
     p.add_argument("--fast-report", metavar="NPZ", help="print FAST tokens per chunk for a dataset file, then exit")
-    p.add_argument("--bench-batch", metavar="NPZ", help="time building batches of 32 from a dataset file, then exit")
+    p.add_argument("--bench-batch", metavar="NPZ", help="time loading a dataset file (or several, comma-separated) and building batches of 32 from it, then exit")
     args = p.parse_args(argv)
     if args.fast_report:
         return fast_report(args.fast_report)

@@ -1,5 +1,6 @@
 """data.py as a specification: collection, the automatic CoT annotations, the dataset file, stage sequences, batches."""
 import re
+import zipfile
 
 import numpy as np
 import pytest
@@ -474,7 +475,7 @@ def test_dataset_file_loads_without_pickle(files):
         assert int(z["format_version"]) == data.FORMAT_VERSION
 
 
-@pytest.mark.parametrize("damage", ["corrupt", "truncated", "wrong_version", "missing_key"])
+@pytest.mark.parametrize("damage", ["corrupt", "truncated", "wrong_version", "missing_key", "image_byte_flipped"])
 def test_damaged_dataset_files_are_refused_with_what_to_do(damage, files, tmp_path):
     raw = open(files["single"], "rb").read()
     path = str(tmp_path / "bad.npz")
@@ -487,9 +488,15 @@ def test_damaged_dataset_files_are_refused_with_what_to_do(damage, files, tmp_pa
             arrays = dict(z)
         if damage == "wrong_version":
             arrays["format_version"] = np.array(data.FORMAT_VERSION + 1)
-        else:
+        elif damage == "missing_key":
             del arrays["cot_reasoning"]
-        np.savez(path, **arrays)
+        np.savez(path, **arrays)      # stored, not compressed: a flipped byte of an image is caught by the CRC alone
+        if damage == "image_byte_flipped":
+            with zipfile.ZipFile(path) as zf:
+                info = zf.getinfo("images.npy")
+            raw = bytearray(open(path, "rb").read())
+            raw[info.header_offset + 30 + len(info.filename) + 1000] ^= 0xFF    # past the headers, in the pixels
+            open(path, "wb").write(bytes(raw))
     with pytest.raises(ValueError, match="python data.py"):
         data.load_dataset(path)
 
@@ -524,6 +531,11 @@ def test_single_and_long_files_merge_episode_by_episode(sim_dataset, tmp_path):
     assert len(m["images"]) == m["episode_starts"][-1] == len(a["images"]) + len(b["images"])
     first_long = m["episode_starts"][len(a["seeds"])]
     assert np.array_equal(m["images"][first_long], b["images"][0])
+    # the files' images are read straight into one array, the rest merged: the same as merging each file's load
+    alone = data.merge_datasets([a, b])
+    assert alone.keys() == m.keys()
+    assert all(np.array_equal(m[k], alone[k]) for k in m if m[k].dtype.kind != "f") and \
+        all(np.array_equal(m[k], alone[k], equal_nan=True) for k in m if m[k].dtype.kind == "f")
     assert m["target_names"].shape[1] == 2 and m["target_names"][0, 1] == ""
     assert list(m["instructions"][-2:]) == list(b["instructions"])
     ds = data.SequenceDataset(m, *data.build_tokenizers(m), mode="stage1")
