@@ -72,7 +72,8 @@ class Args(TrainArgs):
     eval.FLOW_STEPS (1) unless told --flow-steps"""
     tau_dist: str = "uniform"
     """flow time distribution in training: 'uniform' (paper) or 'beta' (1 - s with s ~ Beta(1.5, 1), as GR00T:
-    weighted to the noisy end, tau = 0)"""
+    weighted to the noisy end, tau = 0; three draws each: long 73.2% against 72.0% over 1200 episodes, level;
+    EXPERIMENTS.md, fortieth round)"""
     flow_samples: int = 1
     """(noise, tau) draws per sample and step: the DiT trains on each VLM condition this many times (the VLM
     pass, the dear part, runs once)"""
