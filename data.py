@@ -493,7 +493,7 @@ def load_dataset(path):
     if key not in _LOADED:
         # the images of all the files are decompressed straight into one array: no second copy of them to merge, and
         # in a fifth of np.load's time (EXPERIMENTS.md, fortieth round)
-        shapes = [_member_shape(p, "images") for p in paths]
+        shapes = [_image_shape(p) for p in paths]
         images = np.empty((sum(s[0] for s in shapes),) + tuple(shapes[0][1:]), np.uint8)
         ds, at = [], 0
         for p in paths:
@@ -508,11 +508,11 @@ def load_dataset(path):
     return dict(_LOADED[key])
 
 
-def _member_shape(path, name):
-    """The shape of one array of a dataset file, read from its header alone; (0,) where the file has no such array
-    or cannot be read (_load_file then says what is wrong with it)."""
+def _image_shape(path):
+    """The shape of a dataset file's images, read from their header alone; (0,) where the file has none or cannot
+    be read (_load_file then says what is wrong with it)."""
     try:
-        with zipfile.ZipFile(path) as zf, zf.open(name + ".npy") as f:
+        with zipfile.ZipFile(path) as zf, zf.open("images.npy") as f:
             return _npy_header(f)[0]
     except Exception:
         return (0,)
@@ -547,14 +547,14 @@ def _read_images(path, out, chunk=1 << 24):
     return part
 
 
-def _load_file(path, images=None):
-    """The arrays of one dataset file that load_dataset has found to exist, checked for version and completeness.
-    images: an array to decompress the file's images into (load_dataset's merged one), instead of a new one."""
+def _load_file(path, images):
+    """The arrays of one dataset file that load_dataset has found to exist, checked for version and completeness;
+    its images are decompressed into the front of `images` (load_dataset's array for all the files)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files if images is None or k != "images"}
-            fill = images is not None and "images" in z.files      # (a file without images fails the check below)
-        if fill:
+            d = {k: z[k] for k in z.files if k != "images"}
+            has_images = "images" in z.files      # (a file without them fails the check below)
+        if has_images:
             d["images"] = _read_images(path, images)
     except Exception as e:  # zip, zlib, header and pickle errors all mean the same thing here
         raise ValueError(f"dataset {path} is corrupt or truncated ({type(e).__name__}: {e}): "
