@@ -646,7 +646,7 @@ def vlm_losses(model, batch, use_cache=True):
 class DiTConfig:
     d_cond: int = 128            # width of the VLM hidden states it reads
     d_model: int = 128
-    n_layer: int = 4             # alternating cross- and self-attention (paper: 16 layers)
+    n_layer: int = 8             # alternating cross- and self-attention (paper: 16 layers)
     n_head: int = 4
     action_dim: int = 4
     horizon: int = 8

@@ -61,8 +61,9 @@ class Args(TrainArgs):
     at 0.74x the step; EXPERIMENTS.md, eighteenth round)"""
     dit_d_model: int = 128
     """DiT width"""
-    dit_layers: int = 4
-    """DiT depth, alternating cross- and self-attention (paper: 16)"""
+    dit_layers: int = 8
+    """DiT depth, alternating cross- and self-attention (paper: 16; 4 before the forty-first round: long 70.9%
+    against 76.6% over two draws of 400 episodes, EXPERIMENTS.md)"""
     dit_heads: int = 4
     """DiT attention heads"""
     n_future: int = 4
