@@ -345,7 +345,8 @@ def ablation_main_budget(root, name, quick=False, seed=0, episodes=None, threads
                                                if n > 1),
            "train_s": times, "train_seed": train_seed, "layouts": sim.LAYOUT_VERSION,
            "results": {}}
-    trained = trained_mode(load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3"))
+    ck3 = load_checkpoint(f"{runs}/stage3/ckpt.pt", "stage3")
+    trained, out["dit_layers"] = trained_mode(ck3), ck3["dit_config"]["n_layer"]
     for mode in (trained,) + (("nocot",) if trained != "nocot" else ()):
         # without the grasp check, as every ablation cell before it was evaluated, so that the cells compare
         pol = Policy(f"{runs}/stage3/ckpt.pt", mode=mode, regrasp=False)
@@ -393,10 +394,11 @@ def ablation_tables(root):
         cells = [pct(res[f"{m} {s}"]) if m else "-" for m in (trained, second) for s in ("single", "long")]
         b, t = run["budget"], run["train_s"]
         b1, b3 = b.get("b1", 16), b.get("b3", 16)     # the runs before the thirty-third round: batch 16
+        layers = run.get("dit_layers", 4)              # the runs before the forty-first round: a DiT of 4 layers
         steps = {"stage1": f"{b['s1']}" + f" @ {b1}" * (b1 != 16), "stage2": f"3 x {b['s2']}",
                  "stage3": f"{b['s3']}" + f" @ {b3}" * (b3 != 16)}
         training = " + ".join(f"{steps[st]} ({'kept' if sec is None else f'{sec / 60:.0f}'})"
-                              for st, sec in t.items())
+                              for st, sec in t.items()) + f"; DiT of {layers} layers"
         return (*marks, label, trained, *cells, training, run["machine"])
 
     for name, (_, _, marks) in ABLATIONS.items():
@@ -411,7 +413,8 @@ def ablation_tables(root):
         return [pct(res[f"{mode} {s}"]) if f"{mode} {s}" in res else "not run" for s in ("single", "long")]
     return (md_table(["Text-CoT", "Latent Text-CoT", "Latent Vis-CoT", "variant", "inference", "single", "long",
                       "single, no CoT at inference", "long, no CoT at inference",
-                      "steps (@ global batch where not 16; minutes; kept: trained by an earlier run): I + II + III",
+                      "steps (@ global batch where not 16; minutes; kept: trained by an earlier run): "
+                      "I + II + III, the DiT's depth",
                       "machine"], rows),
             md_table(["setting", "single", "long"],
                      [("train w/o CoT, infer w/o CoT", *cell("no CoT", "nocot")),
@@ -551,7 +554,8 @@ def write_summary(rec, B, root, robust):
     out += ["## Ablation: forms of CoT supervision (the main run's budget)", "",
             "Each variant is trained by `python eval.py --ablation NAME`, not by the pipeline (about 20 minutes "
             "each on the Zen 5 in bf16, an hour on the Zen 3 in fp32): the main run's steps, Stage II for the latent "
-            "text variants only, and Stage III with `--box-fresh 0`, so that all have the same Stage III (the main run has fresh scenes); all act through "
+            "text variants only, and Stage III with `--box-fresh 0`, so that all have the same Stage III (the "
+            "main run has fresh scenes, and its DiT may be deeper: each row gives its own); all act through "
             "the DiT, without the grasp check. The text-CoT variant, which writes its CoT at inference, keeps "
             "`L_cot` on its explicit sequences in Stage III (`stage3_flow.py --cot-loss`; without it, it forgets "
             "the CoT), and those sequences end its CoT with \" Action:\", where its decoder stops. The pipeline "

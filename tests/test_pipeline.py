@@ -9,6 +9,7 @@ import torch
 
 import eval as ev
 import pipeline as P
+import stage3_flow
 
 pytestmark = pytest.mark.xdist_group("pipeline")   # one worker runs its module fixtures, once
 
@@ -400,12 +401,15 @@ def test_an_ablation_at_the_main_budget_trains_its_variant_and_tabulates_it(quic
     assert {k: r["n"] for k, r in out["results"].items()} == {"nocot single": P.QUICK_BUDGET.eval_single,
                                                                "nocot long": P.QUICK_BUDGET.eval_long}
     with open(os.path.join(quick_root, "results", "ablation_latent_visual_cot.json")) as f:
-        assert json.load(f)["results"].keys() == out["results"].keys()
+        saved = json.load(f)
+    assert saved["results"].keys() == out["results"].keys()
+    assert saved["dit_layers"] == stage3_flow.QUICK["dit_layers"]        # the depth of the DiT it trained
     # again with --keep-stages: both stages are there, trained to their steps, so it only evaluates them again
     again = ev.main(["--ablation", "latent_visual_cot", "--quick", "--root", quick_root, "--keep-stages"])
     assert again["train_s"] == {"stage1": None, "stage3": None} and again["results"] == out["results"]
     variants, at_inference = P.ablation_tables(quick_root)
     assert "| x | x | v | latent visual CoT | nocot | " in variants and f"{P.QUICK_BUDGET.s1} (kept)" in variants
+    assert f"{P.QUICK_BUDGET.s3} (kept); DiT of {stage3_flow.QUICK['dit_layers']} layers |" in variants
     assert "| no CoT | not run: `python eval.py --ablation no_cot` |" in variants     # the variants not trained here
     assert "| train w/ CoT (LaRA), infer w/ CoT | not run | not run |" in at_inference
     after = ev.main(["--pipeline", "--summary-only", "--root", quick_root])
