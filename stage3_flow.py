@@ -62,8 +62,8 @@ class Args(TrainArgs):
     dit_d_model: int = 128
     """DiT width"""
     dit_layers: int = 8
-    """DiT depth, alternating cross- and self-attention (paper: 16; 4 before the forty-first round: long 70.9%
-    against 76.6% over two draws of 400 episodes, EXPERIMENTS.md)"""
+    """DiT depth, alternating cross- and self-attention (paper: 16; 4 before the forty-first round: long 72.0%
+    against 76.6% over three draws of 400 episodes, EXPERIMENTS.md)"""
     dit_heads: int = 4
     """DiT attention heads"""
     n_future: int = 4
