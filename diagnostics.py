@@ -19,6 +19,7 @@ commands are eval.py's:
 """
 import collections
 import functools
+from dataclasses import replace
 import glob
 import json
 import os
@@ -35,7 +36,7 @@ import sim
 from model import (IMG_NEXT, LOC_WORDS, TEXT, THINK, ActionExpert, DiTConfig, Generator, ModelConfig, build_model,
                    count_params, flow_matching_loss, generate, load_checkpoint, load_tokenizers, loc_value, vlm_losses)
 from stage1_explicit import cpu_has_bf16, derangement, shuffle_images
-from stage3_flow import dit_condition, dit_state, move_place
+from stage3_flow import Args as Stage3Args, dit_condition, dit_config, dit_state, move_place
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -831,6 +832,7 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
     times, n_next = {}, model.cfg.n_img_next
     k = dit.cfg.flow_steps
     noise = torch.randn(1, dit.cfg.horizon, dit.cfg.action_dim)
+    memory = torch.zeros(1, dtype=torch.long) if dit.cfg.memory else None     # the release count, none so far
 
     def timed(name, fn):
         t0 = time.perf_counter()
@@ -853,8 +855,8 @@ def chunk_parts_ms(model, dit, tok, image, state, prompt, n_cot, rounds):
                 [tok.think_id, tok.end_think_id] + [tok.img_next_id] * n_next, [THINK, TEXT] + [IMG_NEXT] * n_next,
                 latent_first=True))
             cond, pad = g.condition()
-            ctx = timed("DiT context, once per chunk (state token, cond_proj, cross k/v)",
-                        lambda: dit.context(state, cond, pad))
+            ctx = timed("DiT context, once per chunk (box readout, state token, cond_proj, cross k/v)",
+                        lambda: dit.context(state, cond, pad, memory=memory))
             for i in range(k):
                 timed(f"DiT velocity, one Euler step (x{k})", lambda: dit.velocity(noise, mods[:, i:i + 1], ctx))
             g = Generator(model, image, state, prompt, films=films)
@@ -900,7 +902,8 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
     torch.manual_seed(0)
     tok, fast = data.build_tokenizers(data_path)
     model = build_model(ModelConfig(vocab_size=tok.vocab_size))
-    dit = ActionExpert(DiTConfig(d_cond=model.cfg.d_model, flow_steps=flow_steps))
+    # the DiT that stage3_flow.py's defaults build (its box readout and release memory included), as the policy runs it
+    dit = ActionExpert(dit_config(replace(Stage3Args(), flow_steps=flow_steps), model.cfg.d_model, data.HORIZON))
     raw = data.load_dataset(data_path)
     idx = np.random.default_rng(0).integers(0, 10 ** 9, batch_size)
     res = {"params_M": count_params(model) / 1e6, "dit_params_M": count_params(dit) / 1e6, "threads": threads}
@@ -934,14 +937,19 @@ def bench_model(data_path, batch_size=32, n=10, n_calls=50, threads=2, flow_step
         films, mods = model.instruction_films(prompt), dit.step_mods(flow_steps)
     # the *_per_chunk modes compute the FiLM parameters and the DiT's adaLN parameters at every chunk, as the policy
     # did before it kept them (the same code otherwise): the saving, measured in the same rounds
-    modes = {"latent_dit": dict(mode="latent", dit=dit, mods=mods, films=films),
+    memory = torch.zeros(1, dtype=torch.long) if dit.cfg.memory else None
+    modes = {"latent_dit": dict(mode="latent", dit=dit, mods=mods, films=films, memory=memory),
              "latent_fast": dict(mode="latent", max_act=n_act, films=films),
              "explicit_fast": dict(mode="explicit", max_cot=n_cot, max_act=n_act, films=films),
              "latent_free_dit": dict(mode="latent", dit=FreeDiT(), films=films),
-             "latent_dit_per_chunk": dict(mode="latent", dit=dit),
+             "latent_dit_per_chunk": dict(mode="latent", dit=dit, memory=memory),
              "explicit_fast_per_chunk": dict(mode="explicit", max_cot=n_cot, max_act=n_act)}
-    times = _interleaved_ms({name: functools.partial(generate, model, tok, image, state, prompt, **kw)
-                             for name, kw in modes.items()}, n_calls)
+    calls = {name: functools.partial(generate, model, tok, image, state, prompt, **kw) for name, kw in modes.items()}
+    out = calls["explicit_fast"]()
+    if (len(out["cot_ids"]), len(out["fast"])) != (n_cot, n_act):    # else the modes would not do the work we say
+        raise RuntimeError(f"the bench's explicit chunk decoded {len(out['cot_ids'])} CoT and {len(out['fast'])} FAST "
+                           f"tokens, not the dataset's mean {n_cot} and {n_act}: the untrained model stopped early")
+    times = _interleaved_ms(calls, n_calls)
     for name, t in times.items():
         res[f"{name}_ms"], res[f"{name}_p90_ms"] = float(np.median(t)), float(np.percentile(t, 90))
     res["explicit_over_latent_dit"] = res["explicit_fast_ms"] / res["latent_dit_ms"]

@@ -145,6 +145,8 @@ class Policy:
 
     def query(self, obs):
         """One call of model.generate on this observation: its whole output dict."""
+        if self.prompt is None:
+            raise RuntimeError("Policy.query before Policy.reset(instruction): reset it with the episode's instruction")
         image = torch.as_tensor(obs["image"][None]).to(self.device)
         state = torch.as_tensor(data.normalize_state(obs["state"], self.state_stats)[None]).to(self.device)
         boxes = None
@@ -227,7 +229,7 @@ class Policy:
         return REOPEN.copy() if self.reopening else None
 
     def _act(self, obs):
-        if self.ensemble:       # ACT's temporal ensembling: a chunk every step, the overlapping predictions averaged
+        if self.ensemble:       # temporal ensembling as ACT's, but the newest chunk weighs most (ACT: the oldest)
             chunk, _ = self.chunk(obs)
             self.queue = [c[1:] for c in self.queue if len(c) > 1] + [chunk]
             pred = np.stack([c[0] for c in self.queue[::-1]])              # newest first
@@ -611,8 +613,9 @@ class Args:
     perturb: str = "clean"
     """observation perturbation: clean, blur-H, blur-L, noise-H or noise-L (the paper's robustness table)"""
     ensemble: float = 0.0
-    """temporal ensembling (ACT): query every step and act with the mean of all chunks' predictions for this step,
-    the one from k steps ago weighted exp(-ensemble * k) (0: off, execute --exec-horizon actions per chunk)"""
+    """temporal ensembling after ACT: query every step and act with the mean of all chunks' predictions for this step,
+    the one from k steps ago weighted exp(-ensemble * k), so the newest weighs most (ACT weighs the oldest most; 0:
+    off, execute --exec-horizon actions per chunk)"""
     unstick: float = 0.0
     """a DiT policy that finds its state within this many metres (and gripper opening) of where it was at its last
     query samples that chunk (noise 1, 4 Euler steps) instead of taking the mean chunk, which would repeat itself
@@ -731,6 +734,10 @@ def main(argv=None):
         refuse_unread(args, f"--{command.replace('_', '-')}",
                       {"latency": ("noise_scale", "flow_steps"), "bench_model": ("flow_steps",),
                        "readout_loop": POLICY_ARGS, "placements": POLICY_ARGS}.get(command, ()))
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes {args.episodes}: evaluate at least one episode")
+    if args.ensemble and "exec_horizon" in args.given:     # the ensembling policy queries at every step
+        raise SystemExit("--ensemble acts on a new chunk at every step and executes no --exec-horizon: drop one")
     if args.train_seed and not args.ablation:
         raise SystemExit("--train-seed is the training seed of an --ablation run: use it with --ablation NAME")
     if args.keep_stages and not args.ablation:

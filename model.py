@@ -1040,9 +1040,11 @@ def load_checkpoint(path, expect_stage=None, hint="", partial=False):
     """Load a checkpoint and refuse a missing, corrupt or wrong-stage file with a message that says what to do;
     also a Stage II one saved before its last sub-stage (a curriculum cut short), unless `partial` (its resume)."""
     scripts = dict(zip(STAGES, ("stage1_explicit.py", "stage2_curriculum.py", "stage3_flow.py")))
-    hint = hint or (f"run python {scripts[expect_stage]}" if expect_stage else "retrain the stage that wrote it")
+    hint = hint or (f"run python {scripts[expect_stage]}" if expect_stage else "")
     if not os.path.exists(path):
-        raise FileNotFoundError(f"checkpoint {path} not found: {hint} first")
+        todo = hint or f"train it with the stage script that writes it ({', '.join(scripts.values())})"
+        raise FileNotFoundError(f"checkpoint {path} not found: {todo} first")
+    hint = hint or "retrain the stage that wrote it"
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle/zip errors differ by version; the message is what matters

@@ -177,6 +177,16 @@ DIT_STATE = {"z_opening": (2, 3), "full": (0, 1, 2, 3)}
 ORACLE_COLS = tuple(range(4, 12))   # state columns 4-11 of an --oracle-boxes DiT: [target box, container box]
 
 
+def dit_config(args, d_cond, horizon):
+    """The DiT that these Args build (a new one, not a warm start) on VLM states of width d_cond."""
+    return DiTConfig(
+        d_cond=d_cond, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads, horizon=horizon,
+        n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
+        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
+        box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head,
+        memory=args.memory)
+
+
 def reads_boxes(dit):
     """Whether a DiT was trained with --oracle-boxes (its state columns go past the robot's 4)."""
     return max(dit.cfg.state_cols) >= 4
@@ -241,6 +251,9 @@ def main(argv=None):
     else:
         if args.init_stage not in ("stage1", "stage2", "stage3"):
             raise SystemExit(f"--init-stage {args.init_stage!r}: use 'stage2', 'stage1' or 'stage3'")
+        if args.init_stage != "stage2" and "init" not in getattr(args, "given", ()):
+            raise SystemExit(f"--init-stage {args.init_stage} starts from a {args.init_stage} checkpoint: name it, "
+                             f"e.g. --init runs/{args.init_stage}/ckpt.pt (the default --init is Stage II's)")
         ck = load_checkpoint(args.init, args.init_stage)
     if args.box_head and args.oracle_boxes:
         raise SystemExit("--box-head reads the boxes off the VLM, --oracle-boxes gets the true ones: use one of them "
@@ -257,17 +270,19 @@ def main(argv=None):
     tok, fast = load_tokenizers(ck)
     dcfg = dict(ck["data_config"])
     dcfg["memory_prompt"] = dcfg.get("memory_prompt", False) or args.memory_prompt
-    dit_cfg = DiTConfig(**ck["dit_config"]) if warm else DiTConfig(
-        d_cond=model.cfg.d_model, d_model=args.dit_d_model, n_layer=args.dit_layers, n_head=args.dit_heads,
-        horizon=dcfg["horizon"], n_future=args.n_future, flow_steps=args.flow_steps, tau_dist=args.tau_dist,
-        state_cols=dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ()),
-        box_head=args.box_head, place_box=args.place_box and args.box_head, world_head=args.world_head,
-        memory=args.memory)
+    dit_cfg = DiTConfig(**ck["dit_config"]) if warm else dit_config(args, model.cfg.d_model, dcfg["horizon"])
     loaded = ckpt_path if args.resume else args.init
     fixed = {"dit_d_model": "d_model", "dit_layers": "n_layer", "dit_heads": "n_head", "n_future": "n_future",
              "tau_dist": "tau_dist", "flow_steps": "flow_steps", "box_head": "box_head"}
     clash = [f"--{a.replace('_', '-')} {getattr(args, a)} (it has {getattr(dit_cfg, f)})" for a, f in fixed.items()
              if warm and a in getattr(args, "given", ()) and getattr(args, a) != getattr(dit_cfg, f)]
+    given = getattr(args, "given", ())
+    cols = dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ())
+    if warm and {"dit_state", "oracle_boxes"} & given and cols != tuple(dit_cfg.state_cols):
+        clash.append(f"--dit-state {args.dit_state}{' --oracle-boxes' if args.oracle_boxes else ''} (it reads state "
+                     f"columns {tuple(dit_cfg.state_cols)})")
+    if warm and "place_box" in given and args.place_box != dit_cfg.place_box:
+        clash.append(f"--{'' if args.place_box else 'no-'}place-box (it has place_box={dit_cfg.place_box})")
     if clash:                            # a trained DiT keeps its shape and sampler: say so instead of ignoring them
         raise SystemExit(f"{loaded} has a trained DiT, which keeps its own settings: drop {', '.join(clash)}")
     grow = {}                            # parts added to a trained DiT: a world readout, the release memory
@@ -284,8 +299,11 @@ def main(argv=None):
     dit_cfg = replace(dit_cfg, **grow)
     dit = ActionExpert(dit_cfg).to(device)
     if warm:
-        missing, _ = dit.load_state_dict(ck["dit"], strict=not grow)
-        assert all(k.startswith("world") or "memory" in k for k in missing), missing
+        missing, unexpected = dit.load_state_dict(ck["dit"], strict=not grow)
+        lost = [k for k in missing if not (k.startswith("world") or "memory" in k)] + list(unexpected)
+        if lost:                         # only the parts that `grow` adds may start fresh
+            raise SystemExit(f"{loaded}: its DiT does not fit the one built from it (missing or unexpected: "
+                             f"{', '.join(lost[:6])}): retrain it with python stage3_flow.py")
     mode = stage3_mode(source, dcfg)
     if args.world_head and dit.boxes is None:
         raise SystemExit("--world-head goes with the box readout (--box-head), whose --box-fresh scenes it shares")

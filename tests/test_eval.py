@@ -635,6 +635,16 @@ def test_a_policy_setting_the_command_does_not_read_stops_it():
     assert ev.policy_kwargs(ev.parse_config(ev.Args, ["--unstick", "0.01"]))["unstick"] == 0.01
 
 
+def test_settings_that_cannot_work_together_are_refused():
+    """No episodes to score, and an ensembling policy (a chunk at every step) told how many actions of a chunk to
+    execute, stop with a message instead of a ZeroDivisionError or a flag silently ignored."""
+    import pytest
+    with pytest.raises(SystemExit, match="--episodes 0: evaluate at least one episode"):
+        ev.main(["--ckpt", "x.pt", "--episodes", "0"])
+    with pytest.raises(SystemExit, match="--ensemble acts on a new chunk at every step"):
+        ev.main(["--ckpt", "x.pt", "--ensemble", "0.5", "--exec-horizon", "2"])
+
+
 def test_a_shuffle_of_one_sample_is_refused():
     """A batch of one cannot be shuffled across itself: it would report 'shuffled' losses equal to 'own' ones."""
     import pytest

@@ -122,6 +122,16 @@ def test_stage3_flow_loss_falls_and_beats_the_untrained_dit(sim_dataset, stage2_
     with pytest.raises(SystemExit, match=r"drop --dit-layers 3 \(it has 2\), --flow-steps 2 \(it has 4\)"):
         stage3_flow.main(args + ["--steps", "1", "--init", os.path.join(out, "ckpt.pt"), "--init-stage", "stage3",
                                  "--out", str(tmp_path / "clash"), "--dit-layers", "3", "--flow-steps", "2"])
+    # so are what it reads (its state columns) and what its box readout reads for (the target's place, --place-box)
+    with pytest.raises(SystemExit, match=r"drop --dit-state z_opening \(it reads state columns \(0, 1, 2, 3\)\), "
+                                         r"--no-place-box \(it has place_box=True\)"):
+        stage3_flow.main(args + ["--steps", "1", "--init", os.path.join(out, "ckpt.pt"), "--init-stage", "stage3",
+                                 "--out", str(tmp_path / "clash"), "--dit-state", "z_opening", "--no-place-box"])
+    # a warm start names its checkpoint: the default --init is Stage II's
+    with pytest.raises(SystemExit, match=r"--init-stage stage3 starts from a stage3 checkpoint: name it"):
+        i = args.index("--init")
+        no_init = args[:i] + args[i + 2:]
+        stage3_flow.main(no_init + ["--steps", "1", "--init-stage", "stage3", "--out", str(tmp_path / "clash")])
 
 
 def record_dit_types(monkeypatch):
