@@ -589,6 +589,10 @@ class Args:
     """folder that holds data/, runs/ and results/"""
     update_readme: bool = True
     """with --pipeline (not --quick): copy the summary into README.md between the results markers"""
+    stage3_steps: int = 0
+    """with --pipeline: Stage III's steps instead of the budget's (pipeline.Budget.s3: 7,000; 10,000 scored `long` 6.5
+    points higher over three draws and takes about 12 minutes more in a slow spell, EXPERIMENTS.md, forty-third
+    round; 0: the budget's)"""
     summary_only: bool = False
     """with --pipeline: write the summary (and the README's results) again from the results/summary.json of the last
     pipeline under --root and the results/ablation_*.json there, without training or evaluating anything"""
@@ -742,6 +746,8 @@ def main(argv=None):
         raise SystemExit("--train-seed is the training seed of an --ablation run: use it with --ablation NAME")
     if args.keep_stages and not args.ablation:
         raise SystemExit("--keep-stages keeps the finished stages of an --ablation run: use it with --ablation NAME")
+    if args.stage3_steps and not args.pipeline or args.stage3_steps < 0:
+        raise SystemExit(f"--stage3-steps {args.stage3_steps}: the pipeline's Stage III steps, > 0, with --pipeline")
     if args.summary_only and not args.pipeline:
         raise SystemExit("--summary-only writes the pipeline's summary again: use it with --pipeline")
     if args.pipeline or args.ablation or args.ablation_table:

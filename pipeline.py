@@ -18,7 +18,7 @@ import re
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 
@@ -173,6 +173,8 @@ def pipeline(args):
     """Data, the three stages, and every evaluation; writes results/summary.json (all that the summary is written
     from), results/summary.md (and the figures beside it) and, unless quick, the README's results block."""
     B = QUICK_BUDGET if args.quick else Budget()
+    if args.stage3_steps:                      # eval.py --stage3-steps; the summary records the budget it ran
+        B = replace(B, s3=args.stage3_steps)
     root, timer = args.root, Timer()
     res_dir, runs = f"{root}/results", f"{root}/runs"
     os.makedirs(res_dir, exist_ok=True)

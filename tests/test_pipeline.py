@@ -296,7 +296,8 @@ class _Stop(Exception):
 
 
 def test_the_pipeline_trains_every_stage_with_its_thread_count(monkeypatch, tmp_path):
-    """--pipeline --threads N hands N to each stage script (their own default is 2)."""
+    """--pipeline --threads N hands N to each stage script (their own default is 2); --stage3-steps sets Stage III's
+    steps, with --pipeline only."""
     import stage1_explicit
     import stage2_curriculum
     import stage3_flow
@@ -306,12 +307,17 @@ def test_the_pipeline_trains_every_stage_with_its_thread_count(monkeypatch, tmp_
     P.train_main(str(tmp_path), P.QUICK_BUDGET, str(tmp_path / "runs"), flags2=[], s1=1, s2=1, s3=1, threads=1)
     assert len(argvs) == 3 and all(a[a.index("--threads") + 1] == "1" for a in argvs.values()), argvs
 
-    def stop(*a, threads=None, **kw):
-        raise _Stop(threads)
+    def stop(*a, threads=None, s3=None, **kw):
+        raise _Stop(threads, s3)
     monkeypatch.setattr(P, "train_main", stop)
     with pytest.raises(_Stop) as e:
         ev.main(["--pipeline", "--quick", "--threads", "1", "--root", str(tmp_path)])
-    assert e.value.args == (1,)
+    assert e.value.args == (1, P.QUICK_BUDGET.s3)
+    with pytest.raises(_Stop) as e:
+        ev.main(["--pipeline", "--quick", "--threads", "1", "--stage3-steps", "5", "--root", str(tmp_path)])
+    assert e.value.args == (1, 5)
+    with pytest.raises(SystemExit, match="--stage3-steps 5: the pipeline's Stage III steps"):
+        ev.main(["--stage3-steps", "5"])
 
 
 def test_the_pipeline_runs_each_stage_under_torchrun_when_its_budget_has_two_processes(quick_root, tmp_path,
