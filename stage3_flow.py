@@ -274,10 +274,10 @@ def main(argv=None):
     loaded = ckpt_path if args.resume else args.init
     fixed = {"dit_d_model": "d_model", "dit_layers": "n_layer", "dit_heads": "n_head", "n_future": "n_future",
              "tau_dist": "tau_dist", "flow_steps": "flow_steps", "box_head": "box_head"}
-    clash = [f"--{a.replace('_', '-')} {getattr(args, a)} (it has {getattr(dit_cfg, f)})" for a, f in fixed.items()
-             if warm and a in getattr(args, "given", ()) and getattr(args, a) != getattr(dit_cfg, f)]
     given = getattr(args, "given", ())
-    cols = dit_state_cols(args.dit_state) + (ORACLE_COLS if args.oracle_boxes else ())
+    clash = [f"--{a.replace('_', '-')} {getattr(args, a)} (it has {getattr(dit_cfg, f)})" for a, f in fixed.items()
+             if warm and a in given and getattr(args, a) != getattr(dit_cfg, f)]
+    cols = dit_config(args, model.cfg.d_model, dcfg["horizon"]).state_cols     # what these flags would read
     if warm and {"dit_state", "oracle_boxes"} & given and cols != tuple(dit_cfg.state_cols):
         clash.append(f"--dit-state {args.dit_state}{' --oracle-boxes' if args.oracle_boxes else ''} (it reads state "
                      f"columns {tuple(dit_cfg.state_cols)})")
