@@ -19,7 +19,6 @@ commands are eval.py's:
 """
 import collections
 import functools
-from dataclasses import replace
 import glob
 import json
 import os
@@ -27,6 +26,7 @@ import re
 import struct
 import time
 import zlib
+from dataclasses import replace
 
 import numpy as np
 import torch

@@ -746,7 +746,7 @@ def main(argv=None):
         raise SystemExit("--train-seed is the training seed of an --ablation run: use it with --ablation NAME")
     if args.keep_stages and not args.ablation:
         raise SystemExit("--keep-stages keeps the finished stages of an --ablation run: use it with --ablation NAME")
-    if args.stage3_steps and not args.pipeline or args.stage3_steps < 0:
+    if args.stage3_steps < 0 or (args.stage3_steps and not args.pipeline):
         raise SystemExit(f"--stage3-steps {args.stage3_steps}: the pipeline's Stage III steps, > 0, with --pipeline")
     if args.summary_only and not args.pipeline:
         raise SystemExit("--summary-only writes the pipeline's summary again: use it with --pipeline")
