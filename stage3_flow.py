@@ -320,6 +320,8 @@ def main(argv=None):
     dataset = build_dataset(args.data, mode, tok, fast, dcfg, place_box=dit_cfg.place_box,
                             memory_targets=dit_cfg.memory, actions=False)
     start = ck["step"] if args.resume else 0
+    if start:    # a resumed run draws new flow-matching noise (and tau), not the first run's again from --seed
+        torch.manual_seed(args.seed + rank() + 1_000_003 * start)
     sample = Sampler(dataset, args.batch_size, args.seed + start, first_frac=args.first_frac)
     if not 0 <= args.vlm_layers <= model.cfg.n_layer:
         raise SystemExit(f"--vlm-layers {args.vlm_layers}: between 1 and the VLM's {model.cfg.n_layer} blocks (0: all)")

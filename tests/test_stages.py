@@ -697,13 +697,24 @@ def test_a_resumed_run_goes_on_with_grounding_scenes_it_has_not_seen(sim_dataset
                                                               ("stage", "format")} | {"substage": 1})
     check(first, seeds(lambda: stage2_curriculum.main(run2 + ["--resume"])), s2)
 
+    # ... and its flow-matching noise is new too: torch's generator at each step's loss is not the first run's
+    states, flow_loss = [], stage3_flow.flow_matching_loss
+
+    def noise_spy(*a, **k):
+        states.append(torch.get_rng_state())
+        return flow_loss(*a, **k)
+
+    monkeypatch.setattr(stage3_flow, "flow_matching_loss", noise_spy)
     s3 = str(tmp_path / "s3")
     run3 = ["--data", sim_dataset, "--out", s3, "--quick", "--qa-batch", "4", "--box-fresh", "2", "--log-every", "2"]
     drawn.clear()
     stage3_flow.main(run3 + ["--init", os.path.join(s2, "ckpt.pt"), "--steps", "2"])
     assert len(drawn) > len(set(drawn))          # the same seeds: the questions' and the fresh scenes' block
-    first = sorted(set(drawn))
+    first, first_states = sorted(set(drawn)), states[:]
+    states.clear()
     check(first, seeds(lambda: stage3_flow.main(run3 + ["--steps", "4", "--resume"])), s3)
+    assert len(first_states) == len(states) == 2
+    assert not any(torch.equal(a, b) for a in first_states for b in states)
 
 
 def test_missing_corrupt_and_wrong_stage_checkpoints_are_refused(sim_dataset, stage1_run, tmp_path):
