@@ -1164,6 +1164,9 @@ def main(argv=None):
     seed_start = args.seed_start if args.seed_start is not None else FUMBLE_SEED_START if args.fumble else 0
     episodes = collect(args.suite, n, seed_start, args.split, noise=args.dart_noise, workers=args.workers,
                        fumble=args.fumble)
+    if episodes[-1]["seed"] >= QA_SEED_START:   # a validation set there was twice drawn on Stage III's layouts
+        print(f"note: seeds from {QA_SEED_START} (QA_SEED_START) are the stages' fresh grounding scenes, so these "
+              f"layouts are training layouts too; a held-out validation set can start at 400000")
     save_dataset(out, episodes, args.suite)
     print(f"wrote {out} ({os.path.getsize(out) / 1e6:.1f} MB); total time {time.time() - t0:.1f}s")
 

@@ -198,6 +198,15 @@ def test_training_seeds_never_reach_evaluation_seeds(single):
         data.build_tokenizers(bad)
 
 
+def test_a_dataset_on_the_fresh_grounding_scenes_seeds_says_so(tmp_path, capsys):
+    """Seeds from QA_SEED_START are the layouts the stages draw their grounding scenes from: a validation set there
+    is not held out (the README's once was), and data.py says so; seeds below it pass without the note."""
+    for start, noted in ((data.QA_SEED_START, True), (data.QA_SEED_START - 2, False)):
+        data.main(["--suite", "single", "--episodes", "1", "--workers", "1", "--seed-start", str(start),
+                   "--out", str(tmp_path / f"v{start}.npz")])
+        assert ("fresh grounding scenes" in capsys.readouterr().out) == noted, start
+
+
 def test_recorded_arrays_have_the_documented_shapes(single):
     T = single["episode_starts"][-1]
     assert single["images"].shape == (T, 64, 64, 3) and single["images"].dtype == np.uint8
