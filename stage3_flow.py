@@ -51,7 +51,8 @@ class Args(TrainArgs):
     lr: float = 6e-4
     """peak learning rate of the VLM group (2e-4: 34% single success, 6e-4: 64%, 1.5e-3: 26%, 6000 steps each)"""
     dit_lr: float = 2e-3
-    """peak learning rate of the DiT group (the paper: 1e-4, 10x its VLM's 1e-5)"""
+    """peak learning rate of the DiT group (the paper: 1e-4, 10x its VLM's 1e-5; here 10x, 6e-3, scored `long` 54%
+    against 78% and 1e-3 76.5%, one draw each: "Forty-fourth round")"""
     freeze_vlm: bool = False
     """train the DiT alone on frozen VLM states"""
     vlm_layers: int = 0
