@@ -487,15 +487,31 @@ def collect_takeovers(ckpt, suite, episodes, out, seed=0):
 # ----------------------------------------------------------------------------------------------------------------
 # Latency: ms per action chunk, every mode on the same observations
 # ----------------------------------------------------------------------------------------------------------------
-def latency(policies, n_calls=50, seed=0, threads=None):
-    """policies: name -> Policy. Each is called on the same n_calls observations (from the env, eval seeds).
-    Returns name -> {'median_ms', 'p90_ms', 'n'}."""
+LATENCY_MAX_T = 40     # latency observations: frames 0-39 of the expert's `single` episodes (they last 42 on average)
+
+
+def latency_observations(n, seed=0, max_t=LATENCY_MAX_T):
+    """n (obs, instruction) on evaluation seeds, the i-th at step i * 7 mod max_t of the scripted expert's episode, so
+    that every phase is timed (reach, grasp, carry, release, retreat: the explicit CoT's length differs by phase) and
+    not only the first frames. An episode that ends sooner gives its last frame."""
     env = sim.PickPlaceEnv(suite="single")
-    obs_list = []
-    for i in range(n_calls):
+    out = []
+    for i in range(n):
         obs, info = env.reset(seed=data.EVAL_SEED_START + seed + i)
-        obs_list.append((obs, info["instruction"]))
+        expert = sim.ScriptedExpert(env, seed=seed + i)
+        for _ in range(i * 7 % max_t):
+            obs, _, terminated, truncated, _ = env.step(expert.act(obs))
+            if terminated or truncated:
+                break
+        out.append((obs, info["instruction"]))
     env.close()
+    return out
+
+
+def latency(policies, n_calls=50, seed=0, threads=None):
+    """policies: name -> Policy. Each is called on the same n_calls observations (eval seeds, frames from every phase
+    of the expert's episodes: latency_observations). Returns name -> {'median_ms', 'p90_ms', 'n'}."""
+    obs_list = latency_observations(n_calls, seed)
     for pol in policies.values():                     # warm-up, not timed
         pol.reset(obs_list[0][1])
         pol.chunk(obs_list[0][0])

@@ -25,8 +25,8 @@ import torch
 import data
 import sim
 from diagnostics import attention_png, bbox_at_start, bbox_attention, collect_latents, effective_rank, latent_figure
-from eval import (EXEC_HORIZON, FLOW_STEPS, GRASP_TOL, LIFT_Z, LONG_CAUSES, LONG_MARKS, MARKS, NOISE_SCALE,
-                  PAPER_IMAGE, REGRASP, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
+from eval import (EXEC_HORIZON, FLOW_STEPS, GRASP_TOL, LATENCY_MAX_T, LIFT_Z, LONG_CAUSES, LONG_MARKS, MARKS,
+                  NOISE_SCALE, PAPER_IMAGE, REGRASP, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
                   perturbations, rollout_strip, success_rate, trained_mode)
 from model import N_THINK, STAGES, load_checkpoint
 from stage1_explicit import NO_COT_TEXT, image_reliance
@@ -542,7 +542,8 @@ def write_summary(rec, B, root, robust):
                        f"{explicit / lat[name]['median_ms']:.1f}x faster" if lat[name]["median_ms"] < explicit
                        else "-") for name in modes]), "",
             f"Latency: {B.latency_calls} calls per mode after one warm-up, batch 1, torch threads: {rec['threads']}, "
-            "KV cache in every mode. Target: latent inference at least 10x faster than explicit CoT: "
+            f"KV cache in every mode, on frames 0-{LATENCY_MAX_T - 1} of the expert's episodes (every phase; "
+            "`eval.latency_observations`). Target: latent inference at least 10x faster than explicit CoT: "
             f"{'met' if explicit / lat['LaRA: latent thinking + DiT (Stage III)']['median_ms'] >= 10 else 'not met'}"
             f" ({100 * (1 - lat['LaRA: latent thinking + DiT (Stage III)']['median_ms'] / explicit):.0f}% less time;"
             " the paper: up to 90%).", ""]

@@ -268,6 +268,21 @@ def test_latency_times_every_mode_on_the_same_inputs():
     assert len(pols["a"].seen) == 6 and len(set(pols["a"].seen)) >= 5
 
 
+def test_latency_times_frames_from_every_phase_not_only_the_first():
+    """The explicit CoT's length differs by phase (the Subtask and Reasoning words), so the timed observations are
+    frames all through the expert's episodes: the i-th at its step i * 7 mod 40, the gripper moved on all but the
+    first, and a held object (the gripper shut) among them."""
+    import sim
+    obs = ev.latency_observations(6)
+    env = sim.PickPlaceEnv("single")
+    first = [env.reset(seed=ev.data.EVAL_SEED_START + i)[0] for i in range(6)]
+    env.close()
+    assert np.array_equal(obs[0][0]["image"], first[0]["image"])                    # step 0: the first frame
+    moved = [np.abs(o["state"][:3] - f["state"][:3]).max() for (o, _), f in zip(obs[1:], first[1:])]
+    assert min(moved) > 0.01                                                          # steps 7, 14, 21, 28, 35
+    assert min(o["state"][3] for o, _ in obs) < 0.8 * first[0]["state"][3]            # a frame with an object held
+
+
 def test_latency_lets_the_modes_take_turns_on_each_observation():
     """A load that comes and goes must slow every mode alike: the timed calls go a, b, c, a, b, c, ..."""
     order = []
