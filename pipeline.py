@@ -26,8 +26,8 @@ import data
 import sim
 from diagnostics import attention_png, bbox_at_start, bbox_attention, collect_latents, effective_rank, latent_figure
 from eval import (EXEC_HORIZON, FLOW_STEPS, GRASP_TOL, LATENCY_MAX_T, LIFT_Z, LONG_CAUSES, LONG_MARKS, MARKS,
-                  NOISE_SCALE, PAPER_IMAGE, REGRASP, Policy, first_episodes, latency, machine_line, main_policies, md_table, pct,
-                  perturbations, rollout_strip, success_rate, trained_mode)
+                  NOISE_SCALE, PAPER_IMAGE, REGRASP, Policy, first_episodes, latency, machine_line, main_policies,
+                  md_table, pct, perturbations, rollout_strip, success_rate, trained_mode)
 from model import N_THINK, STAGES, load_checkpoint
 from stage1_explicit import NO_COT_TEXT, image_reliance
 
