@@ -667,7 +667,7 @@ class GroundingQuestions:
     """Batches of "where is the {thing} @ BBox: [...]." about every object and container of fresh scenes, the
     distractors included, with the gripper put at a random place first. The expert never heads for what these ask
     about, so nothing but the named thing's pixels can answer them: they break the gripper-follows-target
-    correlation of the demonstrations. Rendered on the fly (about 8 ms a scene), so no scene is seen twice.
+    correlation of the demonstrations. Rendered on the fly (about 4 ms a scene), so no scene is seen twice.
     With task=True the first sample of each scene is its task instead: "{instruction} @ Subtask: reach toward the
     {object}. BBox: [...]." with the grounding head's maps of that object and its container, so that the instruction
     itself, not only a question, is grounded where the gripper tells nothing."""
@@ -764,7 +764,7 @@ class GroundingQuestions:
         return out
 
     def batch(self, n, per_scene=4):
-        """n questions, per_scene of them about each scene (a scene costs about 8 ms to set up and render)."""
+        """n questions, per_scene of them about each scene (a scene costs about 4 ms to set up and render)."""
         samples = []
         while len(samples) < n:
             placed = pair = False
