@@ -555,7 +555,7 @@ def write_summary(rec, B, root, robust):
                                        dict.fromkeys(k[0] for k in robust)]), ""]
     abl = ablation_tables(root)
     out += ["## Ablation: forms of CoT supervision (the main run's budget)", "",
-            "Each variant is trained by `python eval.py --ablation NAME`, not by the pipeline (about 20 minutes "
+            "Each variant is trained by `python eval.py --ablation NAME`, not by the pipeline (20 to 35 minutes "
             "each on the Zen 5 in bf16, an hour on the Zen 3 in fp32): the main run's steps, Stage II for the latent "
             "text variants only, and Stage III with `--box-fresh 0`, so that all have the same Stage III (the "
             "main run has fresh scenes, and its DiT may be deeper: each row gives its own); all act through "
